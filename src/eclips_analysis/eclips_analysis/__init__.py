@@ -1,0 +1,1 @@
+"""Run recorder (MCAP), offline analysis, analytic sweeps, coronagraph and dark-hole contrast."""

@@ -1,0 +1,1 @@
+"""Launch files, parameter files and the process supervisor that runs the whole loop."""

@@ -1,0 +1,91 @@
+"""Run loop nodes as separate OS processes and stop them cleanly.
+
+Each child runs in its own session (a Ctrl-C in the terminal reaches only the
+supervisor, which then stops the children in order) and is asked by the kernel
+to die with the supervisor (PR_SET_PDEATHSIG), so no node outlives a crashed or
+killed supervisor.
+"""
+from __future__ import annotations
+
+import ctypes
+import signal
+import subprocess
+import time
+from dataclasses import dataclass, field
+
+from .nodes import NodeSpec, executable_path
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+@dataclass
+class Supervisor:
+    """Start, watch and stop a set of node processes.
+
+    Parameters
+    ----------
+    specs : sequence of NodeSpec
+        Nodes to start, in start order; they are stopped in reverse order.
+    params_file : str
+        ROS 2 parameter file passed to every node.
+    env : dict
+        Environment of the children (domain id, discovery range).
+    stop_timeout_s : float
+        Time a node gets to exit after SIGINT before it is killed.
+    """
+
+    specs: tuple
+    params_file: str
+    env: dict
+    stop_timeout_s: float = 5.0
+    processes: dict = field(default_factory=dict)
+
+    def start(self) -> None:
+        for spec in self.specs:
+            self.start_node(spec)
+
+    def start_node(self, spec: NodeSpec) -> subprocess.Popen:
+        command = [executable_path(spec.package, spec.executable), "--ros-args",
+                   "--params-file", self.params_file, "-r", f"__node:={spec.name}"]
+        process = subprocess.Popen(command, env=self.env, start_new_session=True,
+                                   preexec_fn=_die_with_parent)
+        self.processes[spec.name] = process
+        return process
+
+    def failed(self) -> dict:
+        """Nodes that have exited on their own, with their exit status."""
+        return {name: p.returncode for name, p in self.processes.items() if p.poll() is not None}
+
+    def stop(self) -> dict:
+        """Stop every node (SIGINT, then SIGKILL after the timeout); return exit statuses."""
+        for name in reversed(list(self.processes)):
+            self.stop_node(name)
+        return {name: p.returncode for name, p in self.processes.items()}
+
+    def stop_node(self, name: str) -> int:
+        process = self.processes[name]
+        if process.poll() is None:
+            process.send_signal(signal.SIGINT)
+            try:
+                process.wait(self.stop_timeout_s)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+        return process.returncode
+
+    def wait(self, duration_s: float, should_stop=lambda: False, poll_s: float = 0.1) -> dict:
+        """Wait ``duration_s`` (forever if 0) or until a node exits or ``should_stop()``.
+
+        Returns the nodes that exited on their own.
+        """
+        deadline = time.monotonic() + duration_s if duration_s > 0 else float("inf")
+        while time.monotonic() < deadline and not should_stop():
+            exited = self.failed()
+            if exited:
+                return exited
+            time.sleep(poll_s)
+        return {}

@@ -1,0 +1,21 @@
+"""Start the whole loop on a ROS 2 install: ros2 launch eclips_bringup loop.launch.py [params_file:=...]."""
+import os
+
+from ament_index_python.packages import get_package_share_directory
+from launch import LaunchDescription
+from launch.actions import DeclareLaunchArgument
+from launch.substitutions import LaunchConfiguration
+from launch_ros.actions import Node
+
+from eclips_bringup.nodes import LOOP_NODES
+
+
+def generate_launch_description():
+    default_params = os.path.join(get_package_share_directory("eclips_bringup"), "config", "loop.yaml")
+    params_file = LaunchConfiguration("params_file")
+    return LaunchDescription(
+        [DeclareLaunchArgument("params_file", default_value=default_params,
+                               description="ROS 2 parameter file for all loop nodes")]
+        + [Node(package=spec.package, executable=spec.executable, name=spec.name,
+                parameters=[params_file], output="screen")
+           for spec in LOOP_NODES])

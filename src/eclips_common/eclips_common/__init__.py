@@ -1,0 +1,1 @@
+"""Shared ROS plumbing of the ECLIPS nodes: numpy message fields, QoS, parameter declaration, domain isolation."""

@@ -1,0 +1,122 @@
+"""What every loop node shares: start-up, telemetry and the process entry point."""
+from __future__ import annotations
+
+import signal
+import sys
+import time
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+
+from eclips_msgs.msg import LoopStatus
+
+from .msgconv import stamp_from_seconds
+from .params import ParameterError
+from .qos import STATUS_QOS, TOPIC_STATUS
+
+
+class LoopNode(Node):
+    """A node of the loop that counts what it processes and publishes LoopStatus.
+
+    Subclasses call :meth:`count_processed` (with the callback's start time) and
+    :meth:`count_rejected` from their callbacks; the telemetry goes out at
+    ``status_rate_hz`` on one shared topic, one message per node.
+    """
+
+    def __init__(self, node_name: str, status_rate_hz: float = 1.0, **kwargs):
+        super().__init__(node_name, **kwargs)
+        self.state = "running"
+        self.frames_processed = 0
+        self.frames_rejected = 0
+        self.frames_late = 0
+        self.frames_lost = 0
+        self.last_frame_index = 0
+        self._busy_total_s = 0.0
+        self._busy_max_s = 0.0
+        self.latency_last_s = 0.0
+        self.last_message = ""
+        self._status_pub = self.create_publisher(LoopStatus, TOPIC_STATUS, STATUS_QOS)
+        self._status_timer = self.create_timer(1.0 / status_rate_hz, self.publish_status)
+
+    def count_processed(self, frame_index: int, started_s: float) -> None:
+        busy_s = time.perf_counter() - started_s
+        self.frames_processed += 1
+        self.last_frame_index = frame_index
+        self._busy_total_s += busy_s
+        self._busy_max_s = max(self._busy_max_s, busy_s)
+
+    def count_rejected(self, reason: str) -> None:
+        self.frames_rejected += 1
+        self.last_message = reason
+        self.get_logger().warning(reason, throttle_duration_sec=1.0)
+
+    def status(self) -> LoopStatus:
+        msg = LoopStatus()
+        msg.header.stamp = stamp_from_seconds(time.time())
+        msg.node_name = self.get_name()
+        msg.state = self.state
+        msg.frames_processed = self.frames_processed
+        msg.frames_rejected = self.frames_rejected
+        msg.frames_late = self.frames_late
+        msg.frames_lost = self.frames_lost
+        msg.last_frame_index = self.last_frame_index
+        msg.processing_time_mean_s = self._busy_total_s / max(self.frames_processed, 1)
+        msg.processing_time_max_s = self._busy_max_s
+        msg.latency_last_s = self.latency_last_s
+        msg.message = self.last_message
+        return msg
+
+    def publish_status(self) -> None:
+        self._status_pub.publish(self.status())
+
+
+def make_executor():
+    """The executor the nodes spin in.
+
+    The C++-backed EventsExecutor held a 1 kHz four-process chain on two cores where
+    the Python executors did not (measured in the project notes); it is experimental
+    in Jazzy, so fall back to the single-threaded one if it is missing.
+    """
+    try:
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor()
+    except ImportError:
+        return rclpy.executors.SingleThreadedExecutor()
+
+
+def run_node(node_class, args=None) -> int:
+    """Process entry point: init, build the node, spin until SIGINT/SIGTERM, clean up.
+
+    A :class:`ParameterError` at construction exits with status 2 and the message
+    naming the parameter, before any topic is touched.
+
+    rclpy's own signal handling is off: the EventsExecutor spins in C++ and neither
+    notices a context shut down by the handler nor survives ``shutdown()`` from
+    another thread (both hang, measured). So the node spins one event at a time
+    with a timeout and Python handlers set a flag it checks between events.
+    """
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop_requested = []
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop_requested.append(True))
+    try:
+        node = node_class()
+    except (ParameterError, ValueError) as exc:
+        print(f"[FATAL] {exc}", file=sys.stderr, flush=True)
+        rclpy.try_shutdown()
+        return 2
+    executor = make_executor()
+    executor.add_node(node)
+    try:
+        while not stop_requested and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.state = "stopped"
+        executor.remove_node(node)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0

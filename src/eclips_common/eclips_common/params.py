@@ -1,0 +1,78 @@
+"""Declaration and validation of node parameters.
+
+Every parameter is declared with a descriptor (description, type, range) so that
+``ros2 param describe`` documents it and rclpy itself refuses out-of-range values
+from a YAML file at start-up. Constraints that a descriptor cannot express
+(choices, cross-parameter checks) raise :class:`ParameterError` naming the parameter.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.node import Node
+
+
+class ParameterError(ValueError):
+    """A parameter value that the node cannot run with."""
+
+    def __init__(self, node_name: str, parameter: str, problem: str):
+        super().__init__(f"{node_name}: parameter '{parameter}' {problem}")
+        self.parameter = parameter
+
+
+@dataclass(frozen=True)
+class Param:
+    """One declared parameter: its default, meaning and admissible values."""
+
+    name: str
+    default: object
+    description: str
+    min_value: float | None = None
+    max_value: float | None = None
+    choices: tuple[str, ...] = ()
+    read_only: bool = True
+
+    def descriptor(self) -> ParameterDescriptor:
+        descriptor = ParameterDescriptor(name=self.name, description=self.description,
+                                         read_only=self.read_only)
+        if self.choices:
+            descriptor.additional_constraints = "one of: " + ", ".join(self.choices)
+        if self.min_value is not None or self.max_value is not None:
+            lo = self.min_value if self.min_value is not None else -1e300
+            hi = self.max_value if self.max_value is not None else 1e300
+            if isinstance(self.default, bool) or not isinstance(self.default, (int, float)):
+                raise TypeError(f"range given for non-numeric parameter {self.name}")
+            if isinstance(self.default, int):
+                descriptor.integer_range = [IntegerRange(from_value=int(max(lo, -2**62)),
+                                                         to_value=int(min(hi, 2**62)), step=0)]
+            else:
+                descriptor.floating_point_range = [FloatingPointRange(from_value=float(lo),
+                                                                      to_value=float(hi), step=0.0)]
+        return descriptor
+
+
+def declare_parameters(node: Node, params: list[Param]) -> dict:
+    """Declare ``params`` on ``node`` and return their validated values by name.
+
+    Raises
+    ------
+    ParameterError
+        If a value is outside its range or choices.
+    """
+    values = {}
+    for p in params:
+        try:
+            value = node.declare_parameter(p.name, p.default, p.descriptor()).value
+        except Exception as exc:  # rclpy raises several types for a bad override
+            raise ParameterError(node.get_name(), p.name, f"was refused: {exc}") from exc
+        if p.choices and value not in p.choices:
+            raise ParameterError(node.get_name(), p.name,
+                                 f"is {value!r}, must be one of {', '.join(p.choices)}")
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            if p.min_value is not None and value < p.min_value:
+                raise ParameterError(node.get_name(), p.name, f"is {value}, must be >= {p.min_value}")
+            if p.max_value is not None and value > p.max_value:
+                raise ParameterError(node.get_name(), p.name, f"is {value}, must be <= {p.max_value}")
+        values[p.name] = value
+    return values

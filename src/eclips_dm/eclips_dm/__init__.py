@@ -1,0 +1,1 @@
+"""Deformable mirror model and DM node."""

@@ -1,0 +1,1 @@
+"""Real-time controller: modal reconstruction, integrator and predictive controllers, analytic loop model, RTC node."""

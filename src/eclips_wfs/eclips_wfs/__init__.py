@@ -1,0 +1,1 @@
+"""Zernike wavefront sensor model, detector, calibration and the WFS node."""
