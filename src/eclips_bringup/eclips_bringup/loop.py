@@ -5,11 +5,13 @@ import argparse
 import os
 import signal
 import sys
+import time
 
 from ament_index_python.packages import get_package_share_directory
 
 from eclips_common.isolation import allocate_domain_id, isolated_environment
 
+from .monitor import StatusMonitor
 from .nodes import LOOP_NODES
 from .supervisor import Supervisor
 
@@ -33,6 +35,7 @@ def run_loop(params_file: str, duration_s: float, domain_id: int | None = None) 
     previous = {s: signal.signal(s, request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     print(f"eclips_loop: starting {len(LOOP_NODES)} nodes on ROS domain {domain_id} "
           f"(localhost only), parameters {params_file}", flush=True)
+    monitor = StatusMonitor(domain_id)
     try:
         supervisor.start()
         exited = supervisor.wait(duration_s, should_stop=lambda: bool(stop_requested))
@@ -40,11 +43,15 @@ def run_loop(params_file: str, duration_s: float, domain_id: int | None = None) 
         statuses = supervisor.stop()
         for s, handler in previous.items():
             signal.signal(s, handler)
+        # The nodes publish a last status as they stop; give it time to arrive.
+        time.sleep(0.3)
+        monitor.close()
+    print(monitor.summary(), flush=True)
     if exited:
         print(f"eclips_loop: node(s) exited during the run: {exited}", file=sys.stderr)
         return 1
     print(f"eclips_loop: stopped, exit statuses {statuses}", flush=True)
-    return 0
+    return 0 if all(code == 0 for code in statuses.values()) else 1
 
 
 def main(argv=None) -> int:

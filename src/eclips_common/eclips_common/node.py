@@ -116,6 +116,7 @@ def run_node(node_class, args=None) -> int:
         pass
     finally:
         node.state = "stopped"
+        node.publish_status()
         executor.remove_node(node)
         node.destroy_node()
         rclpy.try_shutdown()

@@ -19,8 +19,8 @@ PARAMS = [
 
 
 class TelescopeNode(LoopNode):
-    def __init__(self):
-        super().__init__("telescope")
+    def __init__(self, **node_kwargs):
+        super().__init__("telescope", **node_kwargs)
         self.p = declare_parameters(self, PARAMS)
         self.get_logger().warning("PLACEHOLDER PHYSICS: sinusoidal low-order modes on a disk")
         self.modes_m, _ = placeholder_basis(self.p["grid_size_px"])

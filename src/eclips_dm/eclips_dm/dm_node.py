@@ -19,8 +19,8 @@ PARAMS = [
 
 
 class DmNode(LoopNode):
-    def __init__(self):
-        super().__init__("dm")
+    def __init__(self, **node_kwargs):
+        super().__init__("dm", **node_kwargs)
         self.p = declare_parameters(self, PARAMS)
         self.get_logger().warning("PLACEHOLDER PHYSICS: modal DM with exact mode shapes")
         self.modes_m, _ = placeholder_basis(self.p["grid_size_px"])

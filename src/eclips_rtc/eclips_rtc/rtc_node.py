@@ -23,8 +23,8 @@ PARAMS = [
 
 
 class RtcNode(LoopNode):
-    def __init__(self):
-        super().__init__("rtc")
+    def __init__(self, **node_kwargs):
+        super().__init__("rtc", **node_kwargs)
         self.p = declare_parameters(self, PARAMS)
         self.get_logger().warning("PLACEHOLDER PHYSICS: ideal-sensor reconstructor on tip/tilt/focus")
         n = self.p["grid_size_px"]

@@ -22,8 +22,8 @@ PARAMS = [
 
 
 class WfsNode(LoopNode):
-    def __init__(self):
-        super().__init__("wfs")
+    def __init__(self, **node_kwargs):
+        super().__init__("wfs", **node_kwargs)
         self.p = declare_parameters(self, PARAMS)
         self.get_logger().warning("PLACEHOLDER PHYSICS: ideal linear phase sensor")
         n = self.p["grid_size_px"]

@@ -1,0 +1,81 @@
+"""Every eclips_msgs type survives a round trip between two OS processes, and arrays are cheap."""
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rclpy.node import Node
+
+import eclips_msgs.msg as m
+from eclips_common.msgconv import (from_float64_field, seconds_from_stamp, stamp_from_seconds,
+                                   to_float64_field)
+from eclips_common.qos import LOOP_QOS
+
+
+def sample(msg_type):
+    """A message of ``msg_type`` with every field set to a distinctive value."""
+    rng = np.random.default_rng(7)
+    values = {}
+    for name, kind in msg_type.get_fields_and_field_types().items():
+        if name == "header":
+            values[name] = m.OpdFrame().header.__class__(stamp=stamp_from_seconds(12.345678901), frame_id="pupil")
+        elif kind == "sequence<double>":
+            values[name] = to_float64_field(rng.normal(size=64 * 64))
+        elif kind == "double":
+            values[name] = float(rng.normal())
+        elif kind.startswith("uint"):
+            values[name] = int(rng.integers(1, 200))
+        elif kind == "string":
+            values[name] = f"{name}-value"
+        else:
+            raise AssertionError(f"untested field kind {kind} in {msg_type.__name__}")
+    return msg_type(**values)
+
+
+TYPES = [m.OpdFrame, m.WfsFrame, m.ModalVector, m.DmCommand, m.DmSurface, m.LoopStatus]
+
+
+@pytest.fixture
+def echo_process():
+    process = subprocess.Popen([sys.executable, str(Path(__file__).with_name("ros_echo.py"))],
+                               stdout=subprocess.PIPE, text=True)
+    assert process.stdout.readline().strip() == "ready"
+    yield process
+    process.send_signal(signal.SIGINT)
+    process.wait(10)
+
+
+def test_round_trip_between_processes(echo_process, ros_context, spin_until):
+    node = Node("round_trip", context=ros_context)
+    received = {}
+    sent = {t: sample(t) for t in TYPES}
+    publishers = {t: node.create_publisher(t, f"/echo/in/{t.__name__}", LOOP_QOS) for t in TYPES}
+    for t in TYPES:
+        node.create_subscription(t, f"/echo/out/{t.__name__}",
+                                 lambda msg, t=t: received.setdefault(t, msg), LOOP_QOS)
+    deadline = time.monotonic() + 30
+    while len(received) < len(TYPES) and time.monotonic() < deadline:
+        for t in set(TYPES) - set(received):
+            publishers[t].publish(sent[t])
+        spin_until([node], lambda: len(received) == len(TYPES), timeout_s=0.3)
+    assert set(received) == set(TYPES), f"no echo for {set(TYPES) - set(received)}"
+    for t in TYPES:
+        assert received[t] == sent[t], t.__name__
+
+
+def test_array_fields_convert_through_bytes():
+    a = np.random.default_rng(0).normal(size=(128, 128))
+    msg = m.OpdFrame(opd_m=to_float64_field(a))
+    back = from_float64_field(msg.opd_m, (128, 128))
+    np.testing.assert_array_equal(back, a)
+    assert seconds_from_stamp(stamp_from_seconds(1.25)) == 1.25
+
+
+@pytest.mark.parametrize("bad, problem", [(np.array([1.0, np.nan, 2.0, 3.0]), "NaN"),
+                                          (np.ones(5), "expected 4 values")])
+def test_bad_arrays_are_refused_with_a_clear_message(bad, problem):
+    with pytest.raises(ValueError, match=problem):
+        from_float64_field(to_float64_field(bad), (2, 2), name="opd_m")

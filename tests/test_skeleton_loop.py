@@ -1,0 +1,80 @@
+"""The loop closes end to end: in-process for frame accounting, as processes for start/stop."""
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from eclips_common.qos import LOOP_QOS, TOPIC_DM_SURFACE
+from eclips_disturbance.telescope_node import TelescopeNode
+from eclips_dm.dm_node import DmNode
+from eclips_msgs.msg import DmSurface
+from eclips_rtc.rtc_node import RtcNode
+from eclips_wfs.wfs_node import WfsNode
+
+N_FRAMES = 60
+
+
+def test_closed_loop_delivers_every_frame_in_order(ros_context, spin_until):
+    telescope = TelescopeNode(context=ros_context, parameter_overrides=[
+        Parameter("max_frames", value=N_FRAMES), Parameter("rate_hz", value=100.0)])
+    nodes = [telescope] + [cls(context=ros_context) for cls in (WfsNode, RtcNode, DmNode)]
+    probe = Node("probe", context=ros_context)
+    answered = []
+    probe.create_subscription(DmSurface, TOPIC_DM_SURFACE,
+                              lambda msg: answered.append(msg.answers_frame_index), LOOP_QOS)
+    assert spin_until(nodes + [probe], lambda: len(answered) >= N_FRAMES, timeout_s=30)
+    assert answered == list(range(N_FRAMES))
+    for node in nodes:
+        assert node.frames_rejected == 0, node.get_name()
+
+
+def test_out_of_range_parameter_is_refused_by_name():
+    wfs = Path(subprocess.check_output([sys.executable, "-c",
+               "from eclips_bringup.nodes import executable_path as p; print(p('eclips_wfs', 'wfs_node'))"],
+               text=True).strip())
+    result = subprocess.run([wfs, "--ros-args", "-p", "magnitude_v:=99.0"],
+                            capture_output=True, text=True, timeout=30)
+    assert result.returncode == 2
+    assert "magnitude_v" in result.stderr
+
+
+def _loop_children(domain_id):
+    """PIDs of node processes running on ``domain_id``."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes()
+            environ = (entry / "environ").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"__node:=" in cmdline and f"ROS_DOMAIN_ID={domain_id}".encode() in environ:
+            pids.append(int(entry.name))
+    return pids
+
+
+@pytest.mark.parametrize("stop", ["duration", "sigint"])
+def test_loop_processes_start_and_stop_cleanly(stop):
+    from eclips_common.isolation import allocate_domain_id
+    domain_id = allocate_domain_id()
+    args = [sys.executable, "-m", "eclips_bringup.loop", "--domain-id", str(domain_id),
+            "--duration-s", "4" if stop == "duration" else "0"]
+    process = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    if stop == "sigint":
+        deadline = time.monotonic() + 20
+        while len(_loop_children(domain_id)) < 4 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert len(_loop_children(domain_id)) == 4
+        time.sleep(1.0)
+        process.send_signal(signal.SIGINT)
+    output, _ = process.communicate(timeout=60)
+    assert process.returncode == 0, output
+    assert "'telescope': 0" in output
+    assert _loop_children(domain_id) == []
