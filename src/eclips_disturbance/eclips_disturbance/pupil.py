@@ -14,6 +14,7 @@ from functools import lru_cache
 
 import hcipy
 import numpy as np
+from scipy import ndimage
 
 LUVOIR_A_DIAMETER_M = 15.0
 LUVOIR_A_NUM_SEGMENTS = 120
@@ -29,7 +30,8 @@ class Pupil:
     amplitude : ndarray, shape (n, n)
         Transmission of each pixel in [0, 1]; grey pixels at gaps and edges.
     segment_index : ndarray of int, shape (n, n)
-        Segment (0..num_segments-1) covering the pixel centre, -1 where none.
+        Segment (0..num_segments-1) covering the pixel centre, or the nearest one
+        for mask pixels centred in a gap; -1 outside the pupil.
     pixel_scale_m : float
         Size of one pixel in the pupil plane.
     diameter_m : float
@@ -105,6 +107,10 @@ def make_luvoir_a_pupil(grid_size_px: int = DEFAULT_GRID_SIZE_PX,
         inside = np.asarray(seg(grid)) > 0.5
         segment_index[inside & (segment_index < 0)] = i
     segment_index = segment_index.reshape(grid_size_px, grid_size_px)
+    # Grey pixels that straddle a gap count as pupil (mask) yet have their centre in
+    # the gap: give them the nearest segment so every mask pixel has one.
+    _, (rows, cols) = ndimage.distance_transform_edt(segment_index < 0, return_indices=True)
+    segment_index = np.where(amplitude >= 0.5, segment_index[rows, cols], segment_index)
     segment_index[amplitude <= 0] = -1
     amplitude.setflags(write=False)
     segment_index.setflags(write=False)

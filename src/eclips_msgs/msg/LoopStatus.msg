@@ -7,7 +7,7 @@ uint64 frames_rejected            # NaN/inf, wrong size, wrong basis, out of ord
 uint64 frames_late                # frames that missed their deadline
 uint64 frames_lost                # frame indices never received
 uint64 last_frame_index
-float64 processing_time_mean_s    # time spent in the node's callback
+float64 processing_time_mean_s    # time spent in the callback of the node
 float64 processing_time_max_s
 float64 latency_last_s            # receive time minus the source frame stamp
 string message                    # last warning or error, "" if none

@@ -3,7 +3,13 @@ std_msgs/Header header
 uint64 frame_index                # frame the coefficients describe
 string basis_id                   # control basis, e.g. "sample_b_pca"
 string quantity                   # what the vector is, one of the constants below
-string RECONSTRUCTED_RESIDUAL=reconstructed_residual   # RTC estimate from the WFS frame
-string TRUE_RESIDUAL=true_residual                     # ground truth: residual OPD projected on the basis
-string DISTURBANCE=disturbance                         # ground truth: telescope OPD projected on the basis
+# Values of quantity. RECONSTRUCTED_RESIDUAL: estimate of the RTC from the WFS frame.
+# TRUE_RESIDUAL: ground truth, the residual OPD projected on the basis.
+# DISTURBANCE: ground truth, the telescope OPD projected on the basis.
+# COMMAND: the command of the RTC to the DM, in the same basis.
+# (String constants take no trailing comment.)
+string RECONSTRUCTED_RESIDUAL=reconstructed_residual
+string TRUE_RESIDUAL=ground_truth_residual
+string DISTURBANCE=ground_truth_disturbance
+string COMMAND=command
 float64[] coefficients_m          # modal coefficients [m rms over the pupil]

@@ -1,0 +1,267 @@
+"""Principal component analysis of OPD time series, as in the paper.
+
+The data matrix X holds one row per frame and one column per pupil pixel (the
+pixels of the mask, equally weighted), with the temporal mean removed. Its
+singular value decomposition X = U S V^T gives the principal components (rows
+of V^T) ordered by decreasing variance. Modes are scaled to 1 m rms over the
+mask, so that the spatial variance of a frame is the sum of its squared
+coefficients and the mean spatial variance is the sum of the coefficients'
+temporal variances (the paper's orthonormal-basis identity).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg
+import scipy.signal
+import scipy.sparse.linalg
+
+from .synthetic import ModalSeries, sample_basis_id
+
+DEFAULT_NPERSEG = 1024
+
+
+@dataclass(frozen=True)
+class PcaBasis:
+    """Principal components of an OPD series.
+
+    Attributes
+    ----------
+    modes_m : ndarray, shape (K, n, n)
+        Principal components, 1 m rms over ``mask``, zero outside.
+    coefficients_m : ndarray, shape (T, K)
+        Coefficients of each frame of the analysed series [m rms].
+    variance_fraction : ndarray, shape (K,)
+        Share of the total (mean spatial, temporal-mean removed) variance
+        carried by each component.
+    rate_hz : float
+        Frame rate of the analysed series.
+    basis_id : str
+        Name of the basis, e.g. ``"sample_b_pca"``.
+    pupil_id : str
+        Pupil sampling of the modes.
+    mask : ndarray of bool, shape (n, n)
+        Pixels the analysis used.
+    mean_opd_m : ndarray, shape (n, n)
+        Temporal mean removed before the SVD.
+    total_variance_m2 : float
+        Mean spatial variance of the mean-removed series; ``variance_fraction``
+        sums to 1 only when the basis is complete.
+    """
+
+    modes_m: np.ndarray
+    coefficients_m: np.ndarray
+    variance_fraction: np.ndarray
+    rate_hz: float
+    basis_id: str
+    pupil_id: str
+    mask: np.ndarray
+    mean_opd_m: np.ndarray
+    total_variance_m2: float
+
+    @property
+    def num_modes(self) -> int:
+        return self.modes_m.shape[0]
+
+    @property
+    def residual_fraction(self) -> float:
+        """Share of the variance the basis leaves out (0 for a complete basis)."""
+        return max(0.0, 1.0 - float(self.variance_fraction.sum()))
+
+    def project(self, opd_m: np.ndarray) -> np.ndarray:
+        """Coefficients (..., K) of OPD maps (..., n, n) [m rms], mean removed."""
+        pixels = (opd_m - self.mean_opd_m)[..., self.mask]
+        return pixels @ self.modes_m[:, self.mask].T / self.mask.sum()
+
+    def reconstruct(self, coefficients_m: np.ndarray) -> np.ndarray:
+        """OPD maps (..., n, n) from coefficients (..., K), mean added back."""
+        return np.tensordot(coefficients_m, self.modes_m, axes=1) + self.mean_opd_m * self.mask
+
+    def modal_psd(self, nperseg: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """One-sided temporal PSDs of the coefficients (scipy.signal.welch).
+
+        Parameters
+        ----------
+        nperseg : int, optional
+            Welch segment length (default 1024 frames, capped at the series).
+
+        Returns
+        -------
+        f_hz : ndarray, shape (F,)
+        psd_m2_per_hz : ndarray, shape (K, F)
+            Integrates over f_hz to each coefficient's variance [m^2].
+        """
+        return modal_psd(self.coefficients_m, self.rate_hz, nperseg)
+
+    def save(self, path: str | Path) -> None:
+        """Write the basis to an ``.npz`` file."""
+        np.savez(path, modes_m=self.modes_m, coefficients_m=self.coefficients_m,
+                 variance_fraction=self.variance_fraction, rate_hz=self.rate_hz,
+                 basis_id=self.basis_id, pupil_id=self.pupil_id, mask=self.mask,
+                 mean_opd_m=self.mean_opd_m, total_variance_m2=self.total_variance_m2)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "PcaBasis":
+        """Read a basis written by `save`."""
+        with np.load(path, allow_pickle=False) as data:
+            return cls(modes_m=data["modes_m"], coefficients_m=data["coefficients_m"],
+                       variance_fraction=data["variance_fraction"],
+                       rate_hz=float(data["rate_hz"]), basis_id=str(data["basis_id"]),
+                       pupil_id=str(data["pupil_id"]), mask=data["mask"],
+                       mean_opd_m=data["mean_opd_m"],
+                       total_variance_m2=float(data["total_variance_m2"]))
+
+
+def pca(data: ModalSeries | np.ndarray, mask: np.ndarray | None = None,
+        rate_hz: float | None = None, num_modes: int | None = None,
+        basis_id: str | None = None, pupil_id: str | None = None) -> PcaBasis:
+    """Principal components of an OPD series by SVD over the pupil pixels.
+
+    Parameters
+    ----------
+    data : ModalSeries, ndarray (T, n, n) or ndarray (T, P)
+        The series [m]: modal, a cube of maps, or the mask pixels of each
+        frame (in ``mask[mask]`` order). For a `ModalSeries` the SVD of the
+        frame matrix is computed exactly from its modal factors, without
+        forming the frames.
+    mask : ndarray of bool, shape (n, n), optional
+        Pupil pixels to analyse (default: the series' pupil mask; required for
+        an array).
+    rate_hz : float, optional
+        Frame rate (default: the series'; required for an array).
+    num_modes : int, optional
+        Keep only the leading components (a truncated SVD for large arrays).
+    basis_id, pupil_id : str, optional
+        Names to store (defaults from the series, or "" for an array).
+
+    Returns
+    -------
+    PcaBasis
+    """
+    if isinstance(data, ModalSeries):
+        mask = data.pupil.mask if mask is None else mask
+        rate_hz = data.rate_hz if rate_hz is None else rate_hz
+        basis_id = sample_basis_id(data.name) if basis_id is None else basis_id
+        pupil_id = data.pupil.pupil_id if pupil_id is None else pupil_id
+        shape = data.modes_m.shape[1:]
+    else:
+        if mask is None or rate_hz is None:
+            raise ValueError("mask and rate_hz are required when data is an array")
+        shape = mask.shape
+        if data.ndim == 3 and data.shape[1:] != shape:
+            raise ValueError(f"mask shape {mask.shape} does not match the frames {data.shape[1:]}")
+        if data.ndim == 2 and data.shape[1] != np.count_nonzero(mask):
+            raise ValueError(f"data has {data.shape[1]} pixels per frame, the mask {np.count_nonzero(mask)}")
+        if data.ndim not in (2, 3):
+            raise ValueError(f"data must be (T, n, n) or (T, P), got shape {data.shape}")
+    if not rate_hz > 0:
+        raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+    mask = np.asarray(mask, dtype=bool)
+    num_pixels = int(mask.sum())
+
+    if isinstance(data, ModalSeries):
+        # X = C M with C (T, K), M (K, P): with M^T = Q R, X = (C R^T) Q^T, so the
+        # SVD of the small (T, K) matrix C R^T gives that of X exactly.
+        coefficients = data.coefficients_m - data.coefficients_m.mean(axis=0)
+        q, r = np.linalg.qr(data.modes_m[:, mask].T)
+        y = coefficients @ r.T
+        u, s, wt = scipy.linalg.svd(y, full_matrices=False)
+        vt = wt @ q.T
+        mean_pixels = data.coefficients_m.mean(axis=0) @ data.modes_m[:, mask]
+        total_ss = float(np.sum(y * y))
+    else:
+        x = np.asarray(data, dtype=np.float64)
+        x = x[:, np.asarray(mask, dtype=bool)] if x.ndim == 3 else x
+        mean_pixels = x.mean(axis=0)
+        x = x - mean_pixels
+        total_ss = float(np.sum(x * x))
+        rank = min(x.shape)
+        if num_modes is not None and num_modes < rank // 2:
+            # ARPACK on X only touches X through products: far cheaper than a
+            # full SVD of an 8000 x 12000 series when few modes are kept.
+            u, s, vt = scipy.sparse.linalg.svds(x, k=num_modes, random_state=0)
+            order = np.argsort(s)[::-1]
+            u, s, vt = u[:, order], s[order], vt[order]
+        else:
+            u, s, vt = scipy.linalg.svd(x, full_matrices=False)
+    if num_modes is not None:
+        u, s, vt = u[:, :num_modes], s[:num_modes], vt[:num_modes]
+    # Sign convention: the largest pixel of each mode is positive.
+    signs = np.sign(vt[np.arange(vt.shape[0]), np.argmax(np.abs(vt), axis=1)])
+    signs[signs == 0] = 1.0
+    u, vt = u * signs, vt * signs[:, None]
+
+    modes_m = np.zeros((vt.shape[0],) + shape)
+    modes_m[:, mask] = vt * np.sqrt(num_pixels)
+    mean_opd_m = np.zeros(shape)
+    mean_opd_m[mask] = mean_pixels
+    return PcaBasis(modes_m=modes_m, coefficients_m=u * s / np.sqrt(num_pixels),
+                    variance_fraction=s**2 / total_ss if total_ss > 0 else np.zeros_like(s),
+                    rate_hz=float(rate_hz), basis_id=basis_id or "", pupil_id=pupil_id or "",
+                    mask=mask, mean_opd_m=mean_opd_m,
+                    total_variance_m2=total_ss / (num_pixels * u.shape[0]))
+
+
+def modal_psd(coefficients_m: np.ndarray, rate_hz: float,
+              nperseg: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """One-sided Welch PSDs (Hann window, 50 % overlap) of (T, K) coefficients.
+
+    Returns
+    -------
+    f_hz : ndarray, shape (F,)
+    psd_m2_per_hz : ndarray, shape (K, F)
+    """
+    nperseg = min(DEFAULT_NPERSEG if nperseg is None else nperseg, coefficients_m.shape[0])
+    f_hz, psd = scipy.signal.welch(coefficients_m, fs=rate_hz, nperseg=nperseg, axis=0)
+    return f_hz, psd.T
+
+
+def band_variance_m2(coefficients_m: np.ndarray, rate_hz: float,
+                     band_hz: tuple[float, float]) -> np.ndarray:
+    """Variance of each coefficient carried by a frequency band [m^2].
+
+    Uses the full-length periodogram (rectangular window, mean removed), which
+    partitions the realised variance exactly (Parseval), so a narrow vibration
+    line's share is measured without Welch's segment weighting.
+
+    Parameters
+    ----------
+    coefficients_m : ndarray, shape (T, K)
+    rate_hz : float
+    band_hz : (float, float)
+
+    Returns
+    -------
+    ndarray, shape (K,)
+    """
+    f_hz, psd = scipy.signal.periodogram(coefficients_m, fs=rate_hz, window="boxcar", axis=0)
+    inside = (f_hz >= band_hz[0]) & (f_hz <= band_hz[1])
+    return psd[inside].sum(axis=0) * (f_hz[1] - f_hz[0])
+
+
+def fit_power_law(f_hz: np.ndarray, psd: np.ndarray, band_hz: tuple[float, float],
+                  exclude_hz: tuple[tuple[float, float], ...] = ()) -> tuple[float, float]:
+    """Least-squares fit of ``psd = amplitude * f**exponent`` in log-log space.
+
+    Parameters
+    ----------
+    f_hz, psd : ndarray, shape (F,)
+        A one-sided PSD.
+    band_hz : (float, float)
+        Frequencies used for the fit.
+    exclude_hz : sequence of (float, float)
+        Intervals left out (vibration lines).
+
+    Returns
+    -------
+    exponent, amplitude : float
+    """
+    use = (f_hz >= band_hz[0]) & (f_hz <= band_hz[1]) & (psd > 0)
+    for low, high in exclude_hz:
+        use &= (f_hz < low) | (f_hz > high)
+    if use.sum() < 3:
+        raise ValueError(f"band_hz {band_hz} holds fewer than 3 usable frequencies")
+    exponent, log_amplitude = np.polyfit(np.log10(f_hz[use]), np.log10(psd[use]), 1)
+    return float(exponent), float(10**log_amplitude)

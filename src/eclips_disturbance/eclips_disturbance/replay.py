@@ -1,0 +1,247 @@
+"""The telescope source: replays an OPD series at the loop rate.
+
+The series (a synthetic `ModalSeries`, or a bag) is sampled at its own rate,
+e.g. 400 Hz; the loop runs at ``rate_hz`` (100 Hz, 1 kHz...). Loop frame k
+shows the series at series time ``t_k = offset + k * speed / rate_hz``.
+Everything works on modal coefficients where the series has a modal form
+(synthetic series, bags whose stored basis is complete) and on pupil-pixel
+time series otherwise.
+
+Resampling is band-limited (`scipy.signal.resample_poly`, polyphase FIR):
+
+* `TelescopeSource.opd_m` is the instantaneous OPD, low-passed at the lower of
+  the two Nyquist frequencies: replayed at 1 kHz from 400 Hz its spectrum is
+  the source's below 200 Hz and empty above (a 400 Hz series says nothing
+  there; generate the synthetic sample at the loop rate to extend its power
+  laws instead); replayed at 100 Hz it is the source's below 50 Hz.
+* `TelescopeSource.exposure_averaged_opd_m` is the boxcar mean of the
+  (series-band-limited) OPD over ``[t_k - exposure, t_k]``, the paper's
+  H_WFS = sinc(pi f T) exp(-i pi f T) applied to the series, then sampled at
+  the loop times without further filtering: a WFS integrating at 100 Hz does
+  see the 50-200 Hz content folded back.
+
+In ``"loop"`` mode the series repeats (the synthetic series are periodic by
+construction); the boxcar is applied on that periodic extension in both modes,
+so the first exposure of a ``"once"`` replay starting at 0 takes its earlier
+part from the series end. The start offset is rounded to the nearest sample of
+the loop stream.
+"""
+from __future__ import annotations
+
+import math
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+import scipy.signal
+
+from . import bags
+from .pca import PcaBasis
+from .synthetic import ModalSeries
+
+MODES = ("loop", "once")
+# A basis reproduces the bag's frames when it leaves out less than this share.
+_COMPLETE_BASIS_RESIDUAL = 1e-12
+# FIR half length per unit of max(up, down): 4x resample_poly's default, so
+# the passband stays flat (< 1 %) to about 90 % of the lower Nyquist frequency.
+_FIR_HALF_LENGTH = 40
+_FIR_KAISER_BETA = 8.0
+
+
+class TelescopeSource:
+    """OPD frames of a telescope series at the loop rate.
+
+    Build it with `from_series` or `from_bag`.
+
+    Parameters
+    ----------
+    coefficients : ndarray, shape (T, K)
+        Series at its own rate, on the synthesis basis (modal coefficients [m]
+        or pupil-pixel OPD [m]).
+    synthesis_m : ndarray, shape (K, n, n), or None
+        Maps of the K coefficients; None when the coefficients are the pixels
+        of ``mask`` themselves.
+    mask : ndarray of bool, shape (n, n)
+        Pupil pixels.
+    mean_opd_m : ndarray, shape (n, n)
+        Static map added to every frame.
+    series_rate_hz, rate_hz : float
+        Series rate and loop rate.
+    mode : {"loop", "once"}
+        Repeat the series or stop at its end.
+    offset_s : float
+        Series time of loop frame 0.
+    speed : float
+        Series seconds per loop second.
+    basis : PcaBasis, optional
+        Basis of the true modal coefficients.
+    to_basis : (ndarray (K, Kb), ndarray (Kb,)), optional
+        Affine map from synthesis coefficients to ``basis`` coefficients.
+    """
+
+    def __init__(self, coefficients: np.ndarray, synthesis_m: np.ndarray | None,
+                 mask: np.ndarray, mean_opd_m: np.ndarray, series_rate_hz: float,
+                 rate_hz: float, mode: str = "loop", offset_s: float = 0.0, speed: float = 1.0,
+                 basis: PcaBasis | None = None,
+                 to_basis: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        if not rate_hz > 0:
+            raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+        if not speed > 0:
+            raise ValueError(f"speed must be > 0, got {speed}")
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        duration_s = coefficients.shape[0] / series_rate_hz
+        if not 0 <= offset_s < duration_s:
+            raise ValueError(f"offset_s must be in [0, {duration_s}) s, got {offset_s}")
+        self.rate_hz = float(rate_hz)
+        self.series_rate_hz = float(series_rate_hz)
+        self.mode = mode
+        self.speed = float(speed)
+        self.basis = basis
+        self.mask = mask
+        self.mean_opd_m = mean_opd_m
+        self._coefficients = coefficients
+        # (P, K) over the mask pixels, contiguous: one gemv per frame.
+        self._synthesis = (None if synthesis_m is None
+                           else np.ascontiguousarray(synthesis_m[:, mask].T))
+        self._to_basis = to_basis
+        # Loop frames sample the series at rate_hz / speed in series time.
+        ratio = (Fraction(self.rate_hz).limit_denominator(10**6) / Fraction(self.speed).limit_denominator(10**6)
+                 / Fraction(self.series_rate_hz).limit_denominator(10**6))
+        self._up, self._down = ratio.numerator, ratio.denominator
+        self._period_frames = coefficients.shape[0] * self._up // self._down
+        self._start = int(round(offset_s * self.rate_hz / self.speed))
+        self._stream = self._resample(coefficients, anti_alias=True)
+        self._exposure_streams: dict[float, np.ndarray] = {}
+
+    @classmethod
+    def from_series(cls, series: ModalSeries, rate_hz: float, *, basis: PcaBasis | None = None,
+                    mode: str = "loop", offset_s: float = 0.0, speed: float = 1.0) -> "TelescopeSource":
+        """Replay a `ModalSeries`; true coefficients are on ``basis`` if given."""
+        mask = series.pupil.mask
+        to_basis = None
+        if basis is not None:
+            to_basis = _affine_to_basis(series.modes_m[:, mask], basis)
+        return cls(series.coefficients_m, series.modes_m, mask, np.zeros(mask.shape),
+                   series.rate_hz, rate_hz, mode, offset_s, speed, basis, to_basis)
+
+    @classmethod
+    def from_bag(cls, path: str | Path, rate_hz: float, *, mode: str = "loop",
+                 offset_s: float = 0.0, speed: float = 1.0) -> "TelescopeSource":
+        """Replay a bag written by `bags.write_opd_bag`.
+
+        When the bag's basis is complete and holds the coefficients of every
+        frame, the replay is modal (the frames are not read); otherwise the
+        pupil pixels of all frames are loaded.
+        """
+        basis = bags.load_basis(path)
+        num_frames = bags.bag_message_count(path)
+        if (basis is not None and basis.residual_fraction < _COMPLETE_BASIS_RESIDUAL
+                and basis.coefficients_m.shape[0] == num_frames):
+            return cls(basis.coefficients_m, basis.modes_m, basis.mask, basis.mean_opd_m,
+                       basis.rate_hz, rate_hz, mode, offset_s, speed, basis,
+                       (np.eye(basis.num_modes), np.zeros(basis.num_modes)))
+        stamps_ns, cube = bags.read_opd_cube(path)
+        if num_frames < 2:
+            raise ValueError(f"bag {path} holds {num_frames} frames; replay needs at least 2")
+        series_rate_hz = 1e9 * (num_frames - 1) / (stamps_ns[-1] - stamps_ns[0])
+        mask = basis.mask if basis is not None else np.any(cube != 0, axis=0)
+        pixels = cube[:, mask]
+        del cube
+        to_basis = None if basis is None else _affine_to_basis(None, basis)
+        return cls(pixels, None, mask, np.zeros(mask.shape), series_rate_hz, rate_hz,
+                   mode, offset_s, speed, basis, to_basis)
+
+    @property
+    def num_frames(self) -> int | None:
+        """Frames a ``"once"`` replay gives; None (endless) in ``"loop"`` mode."""
+        return None if self.mode == "loop" else self._period_frames - self._start
+
+    def series_time_s(self, k: int) -> float:
+        """Series time shown by loop frame ``k``."""
+        return self._index(k) * self.speed / self.rate_hz
+
+    def opd_m(self, k: int) -> np.ndarray:
+        """Instantaneous OPD (n, n) [m] of loop frame ``k``."""
+        return self._synthesise(self._stream[self._index(k)])
+
+    def exposure_averaged_opd_m(self, k: int, exposure_s: float) -> np.ndarray:
+        """Mean OPD (n, n) [m] over the ``exposure_s`` (loop time) ending at frame ``k``."""
+        return self._synthesise(self._exposure_stream(exposure_s)[self._index(k)])
+
+    def true_coefficients_m(self, k: int) -> np.ndarray:
+        """Coefficients (Kb,) of frame ``k`` on the basis [m rms]."""
+        return self._on_basis(self._stream[self._index(k)])
+
+    def exposure_averaged_coefficients_m(self, k: int, exposure_s: float) -> np.ndarray:
+        """Basis coefficients (Kb,) of `exposure_averaged_opd_m`."""
+        return self._on_basis(self._exposure_stream(exposure_s)[self._index(k)])
+
+    def stream_coefficients(self, start: int, stop: int) -> np.ndarray:
+        """Synthesis coefficients of loop frames ``start:stop`` (for spectra and checks)."""
+        return self._stream[[self._index(k) for k in range(start, stop)]]
+
+    def _index(self, k: int) -> int:
+        if k < 0:
+            raise IndexError(f"frame index must be >= 0, got {k}")
+        j = self._start + k
+        if self.mode == "loop":
+            return j % self._period_frames
+        if j >= self._period_frames:
+            raise IndexError(f"frame {k} is past the end of the series ({self.num_frames} frames)")
+        return j
+
+    def _synthesise(self, coefficients: np.ndarray) -> np.ndarray:
+        opd_m = self.mean_opd_m.copy()
+        opd_m[self.mask] += coefficients if self._synthesis is None else self._synthesis @ coefficients
+        return opd_m
+
+    def _on_basis(self, coefficients: np.ndarray) -> np.ndarray:
+        if self._to_basis is None:
+            raise ValueError("no basis is known for this source: pass basis= to from_series")
+        matrix, offset = self._to_basis
+        return coefficients @ matrix + offset
+
+    def _exposure_stream(self, exposure_s: float) -> np.ndarray:
+        if not exposure_s > 0:
+            raise ValueError(f"exposure_s must be > 0, got {exposure_s}")
+        if exposure_s not in self._exposure_streams:
+            # Boxcar over [t - e, t] of the periodic series: H = sinc(f e) exp(-i pi f e).
+            window_s = exposure_s * self.speed
+            num = self._coefficients.shape[0]
+            f_hz = np.fft.rfftfreq(num, 1.0 / self.series_rate_hz)
+            transfer = np.sinc(f_hz * window_s) * np.exp(-1j * np.pi * f_hz * window_s)
+            averaged = np.fft.irfft(np.fft.rfft(self._coefficients, axis=0) * transfer[:, None],
+                                    n=num, axis=0)
+            self._exposure_streams[exposure_s] = self._resample(averaged, anti_alias=False)
+        return self._exposure_streams[exposure_s]
+
+    def _resample(self, x: np.ndarray, anti_alias: bool) -> np.ndarray:
+        """Series-rate (T, K) -> one period of loop-rate samples (T up / down, K)."""
+        up, down = self._up, self._down
+        # Anti-aliasing cuts at the lower Nyquist frequency; without it, the
+        # interpolation cuts at the series' Nyquist frequency and plain sampling follows.
+        rate_factor = max(up, down) if anti_alias else up
+        half_length = _FIR_HALF_LENGTH * rate_factor
+        # Periodic padding covering the FIR (half_length taps at the up-sampled
+        # rate), a multiple of down so that series sample 0 lands on an output sample.
+        pad = down * math.ceil((half_length / up + 2) / down)
+        padded = np.pad(x, ((pad, pad), (0, 0)), mode="wrap")
+        if rate_factor == 1:  # same rate, or plain sampling of series samples
+            y = padded[::down]
+        else:
+            fir = scipy.signal.firwin(2 * half_length + 1, 1.0 / rate_factor,
+                                      window=("kaiser", _FIR_KAISER_BETA))
+            y = scipy.signal.resample_poly(padded, up, down if anti_alias else 1, axis=0,
+                                           window=fir)[::1 if anti_alias else down]
+        first = pad * up // down
+        return np.ascontiguousarray(y[first:first + self._period_frames])
+
+
+def _affine_to_basis(synthesis_pixels: np.ndarray | None,
+                     basis: PcaBasis) -> tuple[np.ndarray, np.ndarray]:
+    """(K, Kb) matrix and (Kb,) offset projecting synthesis coefficients on a
+    basis; ``synthesis_pixels`` (K, P) None means the coefficients are pixels."""
+    projector = basis.modes_m[:, basis.mask].T / basis.mask.sum()
+    matrix = projector if synthesis_pixels is None else synthesis_pixels @ projector
+    return matrix, -basis.mean_opd_m[basis.mask] @ projector
