@@ -8,22 +8,19 @@ from pathlib import Path
 
 import pytest
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 
+from eclips_bringup.composition import compose
+from eclips_bringup.loop import default_params_file
 from eclips_common.qos import LOOP_QOS, TOPIC_DM_SURFACE
-from eclips_disturbance.telescope_node import TelescopeNode
-from eclips_dm.dm_node import DmNode
 from eclips_msgs.msg import DmSurface
-from eclips_rtc.rtc_node import RtcNode
-from eclips_wfs.wfs_node import WfsNode
 
 N_FRAMES = 60
 
 
-def test_closed_loop_delivers_every_frame_in_order(ros_context, spin_until):
-    telescope = TelescopeNode(context=ros_context, parameter_overrides=[
-        Parameter("max_frames", value=N_FRAMES), Parameter("rate_hz", value=100.0)])
-    nodes = [telescope] + [cls(context=ros_context) for cls in (WfsNode, RtcNode, DmNode)]
+@pytest.mark.parametrize("timing", ["realtime", "lockstep"])
+def test_closed_loop_delivers_every_frame_in_order(ros_context, spin_until, timing):
+    nodes = compose(ros_context, default_params_file(),
+                    {"telescope": {"max_frames": N_FRAMES, "timing": timing}})
     probe = Node("probe", context=ros_context)
     answered = []
     probe.create_subscription(DmSurface, TOPIC_DM_SURFACE,
@@ -67,14 +64,16 @@ def test_loop_processes_start_and_stop_cleanly(stop):
     args = [sys.executable, "-m", "eclips_bringup.loop", "--domain-id", str(domain_id),
             "--duration-s", "4" if stop == "duration" else "0"]
     process = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
     if stop == "sigint":
-        deadline = time.monotonic() + 20
-        while len(_loop_children(domain_id)) < 4 and time.monotonic() < deadline:
-            time.sleep(0.2)
+        for line in process.stdout:
+            lines.append(line)
+            if "all 4 nodes running" in line:
+                break
         assert len(_loop_children(domain_id)) == 4
-        time.sleep(1.0)
         process.send_signal(signal.SIGINT)
     output, _ = process.communicate(timeout=60)
+    output = "".join(lines) + output
     assert process.returncode == 0, output
     assert "'telescope': 0" in output
     assert _loop_children(domain_id) == []

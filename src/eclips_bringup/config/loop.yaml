@@ -3,8 +3,9 @@
 telescope:
   ros__parameters:
     rate_hz: 100.0
-    grid_size_px: 32
+    timing: realtime
     source: placeholder
+    grid_size_px: 32
     max_frames: 0
 wfs:
   ros__parameters:

@@ -36,9 +36,18 @@ def run_loop(params_file: str, duration_s: float, domain_id: int | None = None) 
     print(f"eclips_loop: starting {len(LOOP_NODES)} nodes on ROS domain {domain_id} "
           f"(localhost only), parameters {params_file}", flush=True)
     monitor = StatusMonitor(domain_id)
+    names = {spec.name for spec in LOOP_NODES}
+    announced = []
+
+    def should_stop() -> bool:
+        if not announced and names <= set(monitor.latest):
+            announced.append(True)
+            print(f"eclips_loop: all {len(names)} nodes running", flush=True)
+        return bool(stop_requested)
+
     try:
         supervisor.start()
-        exited = supervisor.wait(duration_s, should_stop=lambda: bool(stop_requested))
+        exited = supervisor.wait(duration_s, should_stop=should_stop)
     finally:
         statuses = supervisor.stop()
         for s, handler in previous.items():
@@ -51,7 +60,9 @@ def run_loop(params_file: str, duration_s: float, domain_id: int | None = None) 
         print(f"eclips_loop: node(s) exited during the run: {exited}", file=sys.stderr)
         return 1
     print(f"eclips_loop: stopped, exit statuses {statuses}", flush=True)
-    return 0 if all(code == 0 for code in statuses.values()) else 1
+    # A node stopped by SIGINT before it had set up its handler (still importing)
+    # exits with -SIGINT: that is a clean stop too.
+    return 0 if all(code in (0, -signal.SIGINT) for code in statuses.values()) else 1
 
 
 def main(argv=None) -> int:

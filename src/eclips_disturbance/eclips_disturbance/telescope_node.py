@@ -1,19 +1,54 @@
-"""Telescope node: publishes the disturbance OPD at the loop rate."""
+"""Telescope node: publishes the disturbance OPD at the loop rate.
+
+Sources: the built-in synthetic LUVOIR-A samples (generated at start-up, seeded),
+a rosbag2 bag of OpdFrame messages, or the walking skeleton's placeholder.
+
+Timing:
+
+- ``realtime``: a wall-clock timer at ``rate_hz``; frames are stamped with the
+  wall clock. A tick that comes more than half a period late is counted in
+  ``frames_late`` (the frame is still published: the series never skips).
+- ``lockstep``: simulated time. Frame k is stamped k / rate_hz and published as
+  soon as the loop has answered frame k - 1 - ``lockstep_lookahead_frames`` (a
+  DmSurface message carries the WFS frame it answers). The loop then runs as fast
+  as the slowest node, and the published series does not depend on timing.
+
+Frame k covers the exposure window [k, k + 1) / rate_hz. With
+``exposure_average`` the OPD is the boxcar mean over that window (the paper's
+H_WFS), otherwise the instantaneous OPD at its end.
+"""
 from __future__ import annotations
 
 import time
 
 from eclips_common.msgconv import stamp_from_seconds, to_float64_field
 from eclips_common.node import LoopNode, run_node
-from eclips_common.params import Param, declare_parameters
+from eclips_common.params import Param, ParameterError, declare_parameters
 from eclips_common.placeholder import placeholder_basis, placeholder_opd_m
-from eclips_common.qos import LOOP_QOS, TOPIC_OPD
-from eclips_msgs.msg import OpdFrame
+from eclips_common.qos import LOOP_QOS, TOPIC_DM_SURFACE, TOPIC_OPD
+from eclips_msgs.msg import DmSurface, OpdFrame
+
+from .pca import pca
+from .replay import MODES, TelescopeSource
+from .synthetic import SAMPLE_NAMES, generate_sample, sample_basis_id
 
 PARAMS = [
     Param("rate_hz", 100.0, "loop frame rate [Hz]", min_value=1.0, max_value=10000.0),
-    Param("grid_size_px", 32, "pixels across the pupil grid", min_value=8, max_value=256),
-    Param("source", "placeholder", "disturbance source", choices=("placeholder",)),
+    Param("timing", "realtime", "realtime (wall clock) or lockstep (simulated time)",
+          choices=("realtime", "lockstep")),
+    Param("lockstep_lookahead_frames", 2, "frames published ahead of the last answered one (lockstep)",
+          min_value=0, max_value=100),
+    Param("source", "synthetic", "disturbance source", choices=("synthetic", "bag", "placeholder")),
+    Param("sample", "B", "synthetic sample", choices=tuple(SAMPLE_NAMES)),
+    Param("series_duration_s", 20.0, "length of the synthetic series [s]", min_value=0.1, max_value=3600.0),
+    Param("series_rate_hz", 400.0, "sampling rate of the synthetic series [Hz]", min_value=1.0, max_value=100000.0),
+    Param("seed", 2021, "seed of the synthetic series", min_value=0),
+    Param("bag_path", "", "rosbag2 bag of OpdFrame messages (source = bag)"),
+    Param("grid_size_px", 128, "pixels across the pupil grid", min_value=8, max_value=256),
+    Param("replay_mode", "loop", "repeat the series or stop at its end", choices=tuple(MODES)),
+    Param("offset_s", 0.0, "series time of loop frame 0 [s]", min_value=0.0),
+    Param("speed", 1.0, "series seconds per loop second", min_value=1e-3, max_value=1e3),
+    Param("exposure_average", True, "publish the OPD averaged over each frame's exposure"),
     Param("max_frames", 0, "stop publishing after this many frames (0: never)", min_value=0),
 ]
 
@@ -22,35 +57,103 @@ class TelescopeNode(LoopNode):
     def __init__(self, **node_kwargs):
         super().__init__("telescope", **node_kwargs)
         self.p = declare_parameters(self, PARAMS)
-        self.get_logger().warning("PLACEHOLDER PHYSICS: sinusoidal low-order modes on a disk")
-        self.modes_m, _ = placeholder_basis(self.p["grid_size_px"])
+        self.period_s = 1.0 / self.p["rate_hz"]
+        self._build_source()
         self.frame_index = 0
-        self.t0_s = time.time()
+        self.last_answered = -1
         self.pub = self.create_publisher(OpdFrame, TOPIC_OPD, LOOP_QOS)
-        self.timer = self.create_timer(1.0 / self.p["rate_hz"], self.tick)
+        if self.p["timing"] == "realtime":
+            self.t0_s = None
+            self.timer = self.create_timer(self.period_s, self.tick)
+        else:
+            self.create_subscription(DmSurface, TOPIC_DM_SURFACE, self.on_answer, LOOP_QOS)
+            # Lockstep starts once the loop is connected (nothing would answer before).
+            self.timer = self.create_timer(0.05, self.start_lockstep)
+
+    def _build_source(self) -> None:
+        p = self.p
+        if p["source"] == "placeholder":
+            self.get_logger().warning("PLACEHOLDER PHYSICS: sinusoidal low-order modes on a disk")
+            modes_m, _ = placeholder_basis(p["grid_size_px"])
+            self.opd_of = lambda k: placeholder_opd_m(k * self.period_s, modes_m)
+            self.pupil_id, self.basis_id = f"placeholder_disk_{p['grid_size_px']}px", ""
+            self.pixel_scale_m = 15.0 / p["grid_size_px"]
+            return
+        if p["source"] == "synthetic":
+            series = generate_sample(p["sample"], duration_s=p["series_duration_s"],
+                                     rate_hz=p["series_rate_hz"], grid_size_px=p["grid_size_px"],
+                                     seed=p["seed"])
+            basis = pca(series, basis_id=sample_basis_id(p["sample"]))
+            source = TelescopeSource.from_series(series, p["rate_hz"], basis=basis, mode=p["replay_mode"],
+                                                 offset_s=p["offset_s"], speed=p["speed"])
+            self.pupil_id, self.pixel_scale_m = series.pupil.pupil_id, series.pupil.pixel_scale_m
+        else:
+            if not p["bag_path"]:
+                raise ParameterError(self.get_name(), "bag_path", "must be set when source is 'bag'")
+            source = TelescopeSource.from_bag(p["bag_path"], p["rate_hz"], mode=p["replay_mode"],
+                                              offset_s=p["offset_s"], speed=p["speed"])
+            self.pupil_id = source.basis.pupil_id if source.basis is not None else ""
+            self.pixel_scale_m = 15.0 / source.mask.shape[0]
+        self.basis_id = source.basis.basis_id if source.basis is not None else ""
+        self.source = source
+        if p["exposure_average"]:
+            self.opd_of = lambda k: source.exposure_averaged_opd_m(k + 1, self.period_s)
+        else:
+            self.opd_of = lambda k: source.opd_m(k + 1)
+        self.get_logger().info(f"source {p['source']} ({self.basis_id or 'no basis'}), "
+                               f"{p['rate_hz']} Hz, {p['timing']}")
+
+    def _finished(self) -> bool:
+        p = self.p
+        limit = p["max_frames"]
+        if p["source"] != "placeholder" and self.source.num_frames is not None:
+            limit = min(limit or self.source.num_frames, self.source.num_frames)
+        return bool(limit) and self.frame_index >= limit
+
+    def publish_frame(self, stamp_s: float) -> None:
+        started = time.perf_counter()
+        k = self.frame_index
+        msg = OpdFrame(frame_index=k, grid_size_px=0, pixel_scale_m=self.pixel_scale_m,
+                       pupil_id=self.pupil_id, basis_id=self.basis_id,
+                       exposure_start_s=k * self.period_s,
+                       exposure_s=self.period_s if self.p["exposure_average"] else 0.0)
+        msg.header.stamp = stamp_from_seconds(stamp_s)
+        msg.header.frame_id = "pupil"
+        opd_m = self.opd_of(k)
+        msg.grid_size_px = opd_m.shape[0]
+        msg.opd_m = to_float64_field(opd_m)
+        self.pub.publish(msg)
+        self.count_processed(k, started)
+        self.frame_index += 1
 
     def tick(self) -> None:
-        max_frames = self.p["max_frames"]
-        if max_frames and self.frame_index >= max_frames:
+        if self._finished():
             self.timer.cancel()
             self.state = "finished"
             return
-        started = time.perf_counter()
-        period_s = 1.0 / self.p["rate_hz"]
-        sim_time_s = self.frame_index * period_s
-        msg = OpdFrame()
-        msg.header.stamp = stamp_from_seconds(time.time())
-        msg.header.frame_id = "pupil"
-        msg.frame_index = self.frame_index
-        msg.grid_size_px = self.p["grid_size_px"]
-        msg.pixel_scale_m = 15.0 / self.p["grid_size_px"]
-        msg.pupil_id = f"placeholder_disk_{self.p['grid_size_px']}px"
-        msg.exposure_start_s = sim_time_s
-        msg.exposure_s = 0.0
-        msg.opd_m = to_float64_field(placeholder_opd_m(sim_time_s, self.modes_m))
-        self.pub.publish(msg)
-        self.count_processed(self.frame_index, started)
-        self.frame_index += 1
+        now_s = time.time()
+        if self.t0_s is None:
+            self.t0_s = now_s - self.frame_index * self.period_s
+        if now_s - (self.t0_s + self.frame_index * self.period_s) > 0.5 * self.period_s:
+            self.frames_late += 1
+        self.publish_frame(now_s)
+
+    def start_lockstep(self) -> None:
+        if self.pub.get_subscription_count() == 0 or self.count_publishers(TOPIC_DM_SURFACE) == 0:
+            return
+        self.timer.cancel()
+        self.publish_allowed()
+
+    def on_answer(self, msg: DmSurface) -> None:
+        self.last_answered = max(self.last_answered, msg.answers_frame_index)
+        self.publish_allowed()
+
+    def publish_allowed(self) -> None:
+        while (not self._finished()
+               and self.frame_index <= self.last_answered + 1 + self.p["lockstep_lookahead_frames"]):
+            self.publish_frame(self.frame_index * self.period_s)
+        if self._finished():
+            self.state = "finished"
 
 
 def main(args=None):
