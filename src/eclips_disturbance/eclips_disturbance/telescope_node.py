@@ -107,7 +107,9 @@ class TelescopeNode(LoopNode):
         p = self.p
         limit = p["max_frames"]
         if p["source"] != "placeholder" and self.source.num_frames is not None:
-            limit = min(limit or self.source.num_frames, self.source.num_frames)
+            # Frame k ends at source sample k + 1: a "once" replay has one frame less.
+            available = self.source.num_frames - 1
+            limit = min(limit or available, available)
         return bool(limit) and self.frame_index >= limit
 
     def publish_frame(self, stamp_s: float) -> None:

@@ -1,0 +1,73 @@
+"""The telescope node replays a bag frame by frame, in lockstep and in real time."""
+import time
+
+import numpy as np
+import pytest
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from eclips_common.msgconv import from_float64_field, seconds_from_stamp
+from eclips_common.qos import LOOP_QOS, TOPIC_DM_SURFACE, TOPIC_OPD
+from eclips_disturbance.bags import write_opd_bag
+from eclips_disturbance.pca import pca
+from eclips_disturbance.replay import TelescopeSource
+from eclips_disturbance.synthetic import generate_sample
+from eclips_disturbance.telescope_node import TelescopeNode
+from eclips_msgs.msg import DmSurface, OpdFrame
+
+RATE_HZ = 100.0
+
+
+@pytest.fixture(scope="module")
+def small_bag(tmp_path_factory):
+    series = generate_sample("B", duration_s=2.0, rate_hz=400.0, grid_size_px=32, seed=3)
+    path = tmp_path_factory.mktemp("bags") / "sample_b_small"
+    write_opd_bag(path, series, basis=pca(series, basis_id="sample_b_pca"))
+    return path
+
+
+def telescope(ros_context, small_bag, **overrides):
+    params = {"source": "bag", "bag_path": str(small_bag), "rate_hz": RATE_HZ, "replay_mode": "once"}
+    params.update(overrides)
+    return TelescopeNode(context=ros_context,
+                         parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+
+
+def test_lockstep_replays_every_frame_of_the_bag_as_the_loop_answers(ros_context, spin_until, small_bag):
+    node = telescope(ros_context, small_bag, timing="lockstep", lockstep_lookahead_frames=0)
+    probe = Node("fake_loop", context=ros_context)
+    answer = probe.create_publisher(DmSurface, TOPIC_DM_SURFACE, LOOP_QOS)
+    frames = []
+
+    def on_opd(msg):
+        frames.append(msg)
+        # Before the answer, nothing more may arrive (lookahead 0).
+        answer.publish(DmSurface(answers_frame_index=msg.frame_index))
+
+    probe.create_subscription(OpdFrame, TOPIC_OPD, on_opd, LOOP_QOS)
+    expected = TelescopeSource.from_bag(small_bag, RATE_HZ, mode="once")
+    assert spin_until([node, probe], lambda: node.state == "finished", timeout_s=60)
+    spin_until([node, probe], lambda: False, timeout_s=0.3)
+    assert [f.frame_index for f in frames] == list(range(expected.num_frames - 1))
+    for f in frames[::37]:
+        k = f.frame_index
+        assert seconds_from_stamp(f.header.stamp) == pytest.approx(k / RATE_HZ)
+        opd_m = from_float64_field(f.opd_m, (f.grid_size_px, f.grid_size_px))
+        np.testing.assert_array_equal(opd_m, expected.exposure_averaged_opd_m(k + 1, 1 / RATE_HZ))
+        assert f.basis_id == "sample_b_pca" and f.exposure_s == pytest.approx(1 / RATE_HZ)
+
+
+def test_realtime_publishes_at_the_loop_rate(ros_context, spin_until, small_bag):
+    node = telescope(ros_context, small_bag, timing="realtime", max_frames=50)
+    probe = Node("listener", context=ros_context)
+    arrivals = []
+    probe.create_subscription(OpdFrame, TOPIC_OPD, lambda msg: arrivals.append(time.monotonic()), LOOP_QOS)
+    assert spin_until([node, probe], lambda: len(arrivals) >= 50, timeout_s=30)
+    mean_period_s = np.diff(arrivals).mean()
+    assert mean_period_s == pytest.approx(1 / RATE_HZ, rel=0.2)
+
+
+def test_bag_source_without_a_path_is_refused_by_name(ros_context):
+    from eclips_common.params import ParameterError
+    with pytest.raises(ParameterError, match="bag_path"):
+        TelescopeNode(context=ros_context, parameter_overrides=[Parameter("source", value="bag")])
