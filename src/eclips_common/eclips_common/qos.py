@@ -13,7 +13,21 @@ STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
 TOPIC_OPD = "/telescope/opd"
 TOPIC_WFS_IMAGE = "/wfs/image"
 TOPIC_TRUE_RESIDUAL = "/wfs/true_residual"
+TOPIC_TRUE_DISTURBANCE = "/wfs/true_disturbance"
 TOPIC_RECONSTRUCTED = "/rtc/residual"
 TOPIC_COMMAND = "/rtc/command"
 TOPIC_DM_SURFACE = "/dm/surface"
 TOPIC_STATUS = "/eclips/status"
+
+#: Every loop topic with its eclips_msgs type and whether it carries full frames
+#: (large: recorded decimated) or vectors (small: recorded at full rate).
+LOOP_TOPICS = {
+    TOPIC_OPD: ("eclips_msgs/msg/OpdFrame", "large"),
+    TOPIC_WFS_IMAGE: ("eclips_msgs/msg/WfsFrame", "large"),
+    TOPIC_DM_SURFACE: ("eclips_msgs/msg/DmSurface", "large"),
+    TOPIC_TRUE_RESIDUAL: ("eclips_msgs/msg/ModalVector", "small"),
+    TOPIC_TRUE_DISTURBANCE: ("eclips_msgs/msg/ModalVector", "small"),
+    TOPIC_RECONSTRUCTED: ("eclips_msgs/msg/ModalVector", "small"),
+    TOPIC_COMMAND: ("eclips_msgs/msg/DmCommand", "small"),
+    TOPIC_STATUS: ("eclips_msgs/msg/LoopStatus", "small"),
+}
