@@ -1,0 +1,48 @@
+# Analytic AO model (eclips_analysis.sweeps). Defaults: the paper Table 1 and section 4.
+analytic_model:
+  ros__parameters:
+    diameter_m: 15.0
+    throughput: 0.3
+    wavelength_m: 5.45e-07
+    fractional_bandwidth: 0.2
+    beta: 1.0
+    read_noise_e: 1.0
+    vega_flux_ph_m2_s_nm: 100000000.0
+    delay_frames: 1.5
+    magnitudes_v:
+    - -4.0
+    - -3.0
+    - -2.0
+    - -1.0
+    - 0.0
+    - 1.0
+    - 2.0
+    - 3.0
+    - 4.0
+    - 5.0
+    - 6.0
+    - 7.0
+    - 8.0
+    - 9.0
+    - 10.0
+    - 11.0
+    num_modes: 10
+    num_modes_pistons: 40
+    pixels_across: 64
+    samplings_px:
+    - 8
+    - 16
+    - 32
+    - 64
+    - 128
+    rates_hz:
+    - 100.0
+    - 1000.0
+    above_nyquist: powerlaw
+    nperseg: 1024
+    duration_s: 20.0
+    series_rate_hz: 400.0
+    grid_size_px: 128
+    seed: 2021
+    psd_magnitude_v: 3.0
+    output_dir: results/analytic

@@ -1,0 +1,226 @@
+"""Analytic AO performance: disturbance PSDs + WFS noise -> optimised residuals -> contrast.
+
+This is the paper's section 4 pipeline, ROS-free. Parameters come from a ROS 2
+style YAML file (``analytic_model: ros__parameters: ...``) whose defaults are
+the paper's Table 1 (``config/analytic_model.yaml``).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from eclips_rtc.noise import (ideal_phase_sensor_interaction_matrix, modal_noise_covariance,
+                              modal_noise_psd_m2_per_hz)
+from eclips_rtc.optimize import (ControllerSolution, ResidualModel, optimize_integrator,
+                                 optimize_predictive)
+from eclips_rtc.transfer import LoopModel, loop_tfs
+from eclips_wfs.photometry import PhotonBudget
+
+CONTROLLERS = ("integrator", "predictive")
+
+
+@dataclass
+class AnalyticConfig:
+    """Parameters of the analytic model (defaults: the paper's Table 1 and section 4)."""
+
+    diameter_m: float = 15.0
+    throughput: float = 0.3
+    wavelength_m: float = 545e-9
+    fractional_bandwidth: float = 0.2
+    beta: float = 1.0
+    read_noise_e: float = 1.0
+    vega_flux_ph_m2_s_nm: float = 1.0e8
+    delay_frames: float = 1.5
+    magnitudes_v: list = field(default_factory=lambda: [float(m) for m in range(-4, 12)])
+    num_modes: int = 10
+    num_modes_pistons: int = 40
+    pixels_across: int = 64
+    samplings_px: list = field(default_factory=lambda: [8, 16, 32, 64, 128])
+    rates_hz: list = field(default_factory=lambda: [100.0, 1000.0])
+    above_nyquist: str = "powerlaw"
+    nperseg: int = 1024
+    duration_s: float = 20.0
+    series_rate_hz: float = 400.0
+    grid_size_px: int = 128
+    seed: int = 2021
+    psd_magnitude_v: float = 3.0
+    output_dir: str = "results/analytic"
+
+    def __post_init__(self):
+        for name in ("diameter_m", "throughput", "wavelength_m", "fractional_bandwidth", "beta",
+                     "vega_flux_ph_m2_s_nm", "duration_s", "series_rate_hz"):
+            value = getattr(self, name)
+            if not np.isfinite(value) or value <= 0:
+                raise ValueError(f"analytic_model.{name} must be > 0, got {value}")
+        if self.read_noise_e < 0 or self.delay_frames < 0:
+            raise ValueError("analytic_model.read_noise_e and delay_frames must be >= 0")
+        if self.num_modes < 1 or self.num_modes_pistons < 1:
+            raise ValueError("analytic_model.num_modes and num_modes_pistons must be >= 1")
+        if not self.magnitudes_v or not self.rates_hz or not self.samplings_px:
+            raise ValueError("analytic_model.magnitudes_v, rates_hz and samplings_px must be "
+                             "non-empty")
+
+    @property
+    def budget(self) -> PhotonBudget:
+        return PhotonBudget(diameter_m=self.diameter_m, throughput=self.throughput,
+                            wavelength_m=self.wavelength_m,
+                            fractional_bandwidth=self.fractional_bandwidth,
+                            vega_flux_ph_m2_s_nm=self.vega_flux_ph_m2_s_nm)
+
+    def to_yaml(self) -> str:
+        """The ROS 2 parameter-file form this config reads back."""
+        return yaml.safe_dump({"analytic_model": {"ros__parameters": asdict(self)}},
+                              sort_keys=False)
+
+
+def load_config(path: str | Path | None = None, **overrides) -> AnalyticConfig:
+    """Read ``analytic_model: ros__parameters:`` from a YAML file; unknown keys are errors."""
+    params = {}
+    if path is not None:
+        document = yaml.safe_load(Path(path).read_text()) or {}
+        try:
+            params = dict(document["analytic_model"]["ros__parameters"])
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"{path}: expected 'analytic_model: ros__parameters:'") from exc
+    params.update({k: v for k, v in overrides.items() if v is not None})
+    known = {f.name for f in fields(AnalyticConfig)}
+    unknown = sorted(set(params) - known)
+    if unknown:
+        raise ValueError(f"unknown analytic_model parameters: {unknown}")
+    return AnalyticConfig(**params)
+
+
+@dataclass
+class Disturbance:
+    """Modal description of one sample: PCA modes and their one-sided PSDs."""
+
+    name: str
+    modes_m: np.ndarray
+    mask: np.ndarray
+    f_hz: np.ndarray
+    psd_m2_per_hz: np.ndarray
+    variance_fraction: np.ndarray
+
+
+def load_disturbance(name: str, config: AnalyticConfig, num_modes: int | None = None
+                     ) -> Disturbance:
+    """Synthetic sample ``name`` ("A", "B", "C", "pistons") reduced to its leading PCs."""
+    from eclips_disturbance.pca import pca
+    from eclips_disturbance.synthetic import generate_sample
+
+    series = generate_sample(name, duration_s=config.duration_s, rate_hz=config.series_rate_hz,
+                             grid_size_px=config.grid_size_px, seed=config.seed)
+    basis = pca(series, num_modes=num_modes or config.num_modes)
+    f_hz, psd = basis.modal_psd(nperseg=config.nperseg)
+    return Disturbance(name, basis.modes_m, basis.mask, f_hz, psd, basis.variance_fraction)
+
+
+def noise_gain_m2_per_rad2(disturbance: Disturbance, pixels_across: int,
+                           config: AnalyticConfig) -> np.ndarray:
+    """Diagonal of ``(G^T G)^-1`` for the ideal phase sensor at this sampling (paper: diagonal only)."""
+    g = ideal_phase_sensor_interaction_matrix(disturbance.modes_m, disturbance.mask,
+                                              pixels_across, config.wavelength_m)
+    return np.diag(modal_noise_covariance(g, 1.0))
+
+
+@dataclass
+class MagnitudeSweep:
+    """Optimised residuals over magnitudes for one loop, sampling and controller.
+
+    Attributes
+    ----------
+    magnitudes_v : ndarray, shape (M,)
+    residual_var_m2 : ndarray, shape (M, K)
+    open_loop_var_m2 : ndarray, shape (K,)
+    solutions : list of ControllerSolution, length M
+    """
+
+    controller: str
+    rate_hz: float
+    pixels_across: int
+    magnitudes_v: np.ndarray
+    residual_var_m2: np.ndarray
+    open_loop_var_m2: np.ndarray
+    solutions: list
+
+    @property
+    def total_rms_m(self) -> np.ndarray:
+        return np.sqrt(self.residual_var_m2.sum(axis=1))
+
+
+def sweep_magnitudes(disturbance: Disturbance, controller: str, rate_hz: float,
+                     pixels_across: int, config: AnalyticConfig, noise_gain=None,
+                     progress=None) -> MagnitudeSweep:
+    """Optimise the controller of every mode at each magnitude.
+
+    Predictive controllers are warm-started from the next brighter magnitude
+    (magnitudes are processed bright to faint), besides the integrator start.
+    """
+    if controller not in CONTROLLERS:
+        raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
+    loop = LoopModel(rate_hz, config.delay_frames)
+    model = ResidualModel(disturbance.f_hz, disturbance.psd_m2_per_hz, loop, config.above_nyquist)
+    gain = noise_gain_m2_per_rad2(disturbance, pixels_across, config) if noise_gain is None \
+        else noise_gain
+    mags = np.asarray(config.magnitudes_v, dtype=float)
+    noise = modal_noise_psd_m2_per_hz(gain, mags, rate_hz, pixels_across, config.budget,
+                                      config.read_noise_e, config.beta)
+    solutions: list[ControllerSolution | None] = [None] * mags.size
+    previous = None
+    for i in np.argsort(mags):
+        integrator = optimize_integrator(model, noise[i])
+        if controller == "predictive":
+            previous = optimize_predictive(model, noise[i], integrator, warm_start=previous)
+            solutions[i] = previous
+        else:
+            solutions[i] = integrator
+        if progress is not None:
+            progress.update(1)
+    residual = np.array([s.residual_var_m2 for s in solutions])
+    return MagnitudeSweep(controller, rate_hz, pixels_across, mags, residual,
+                          model.open_loop_var_m2.copy(), solutions)
+
+
+def corrected_psd(disturbance: Disturbance, solution: ControllerSolution, mode: int,
+                  rate_hz: float, noise_psd_m2_per_hz: float, config: AnalyticConfig):
+    """PSD after correction ``|H|^2 PSD + |H_N|^2 N`` on the (extended) disturbance grid.
+
+    The noise term is counted below the loop Nyquist frequency only.
+    """
+    loop = LoopModel(rate_hz, config.delay_frames)
+    model = ResidualModel(disturbance.f_hz, disturbance.psd_m2_per_hz, loop, config.above_nyquist)
+    rejection, noise = loop_tfs(model.f_hz, loop, solution.a[mode], solution.b[mode])
+    in_band = model.f_hz <= loop.nyquist_hz
+    after = np.abs(rejection) ** 2 * model.psd_m2_per_hz[mode] \
+        + in_band * np.abs(noise) ** 2 * noise_psd_m2_per_hz
+    return model.f_hz, model.psd_m2_per_hz[mode], after
+
+
+def first_magnitude_where(magnitudes_v, condition) -> float:
+    """Faintest magnitude of the bright-side run where ``condition`` holds (nan if never).
+
+    ``condition`` is a boolean array over ``magnitudes_v`` (sorted ascending).
+    """
+    mags = np.asarray(magnitudes_v, dtype=float)
+    cond = np.asarray(condition, dtype=bool)
+    if not cond[0]:
+        return float("nan")
+    stop = np.argmin(cond) if not cond.all() else cond.size
+    return float(mags[stop - 1])
+
+
+def halving_magnitude(sweep: MagnitudeSweep) -> float:
+    """Magnitude where the total residual rms is half the open-loop rms (interpolated)."""
+    ratio = sweep.total_rms_m / np.sqrt(sweep.open_loop_var_m2.sum())
+    order = np.argsort(sweep.magnitudes_v)
+    mags, ratio = sweep.magnitudes_v[order], ratio[order]
+    above = np.nonzero(ratio >= 0.5)[0]
+    if above.size == 0:
+        return float(mags[-1])  # halved at every magnitude swept
+    j = above[0]
+    if j == 0:
+        return float("nan")  # never halved, even at the brightest magnitude
+    return float(np.interp(0.5, [ratio[j - 1], ratio[j]], [mags[j - 1], mags[j]]))

@@ -1,0 +1,130 @@
+"""Time-domain modal controllers for the RTC, vectorised over modes.
+
+Same sign convention as ``transfer.py``::
+
+    C_k = sum_{n=1..p} b_n C_{k-n} + sum_{m=0..q} a_m M_{k-m}
+
+``M_k`` is the modal measurement of the residual, ``C_k`` the modal command
+the DM applies with a minus sign (the correction subtracts it). The integrator
+is ``a = [g]``, ``b = [1]``; a leaky integrator has ``b = [1 - leak]``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from eclips_rtc.transfer import LoopModel, closed_loop_poles
+
+# Controller poles may sit on the unit circle (the integrator's z = 1) but not
+# outside it; the tolerance absorbs np.roots round-off for b1 = 1.
+_POLE_TOLERANCE = 1e-9
+
+
+class ArmaBank:
+    """Independent ARMA/IIR controllers for K modes.
+
+    Parameters
+    ----------
+    a : array_like, shape (K, q+1)
+        Measurement coefficients ``a_0..a_q`` per mode.
+    b : array_like, shape (K, p)
+        Recursive coefficients ``b_1..b_p`` per mode (p may be 0).
+    loop : LoopModel, optional
+        When given, every mode's closed loop must also be stable (all poles of
+        the sampled loop inside the unit circle) or construction fails.
+
+    Raises
+    ------
+    ValueError
+        For non-finite coefficients, bad shapes, a controller pole outside
+        the unit circle or an unstable closed loop, naming the mode.
+    """
+
+    def __init__(self, a, b, loop: LoopModel | None = None):
+        a = np.asarray(a, dtype=float)
+        b = np.asarray(b, dtype=float)
+        if a.ndim != 2 or a.shape[1] < 1:
+            raise ValueError(f"a must be (K, q+1) with q >= 0, got shape {a.shape}")
+        if b.ndim != 2 or b.shape[0] != a.shape[0]:
+            raise ValueError(f"b must be (K, p) with K = {a.shape[0]}, got shape {b.shape}")
+        for name, arr in (("a", a), ("b", b)):
+            bad = np.argwhere(~np.isfinite(arr))
+            if bad.size:
+                mode, coef = bad[0]
+                offset = 0 if name == "a" else 1
+                raise ValueError(f"mode {mode}: coefficient {name}{coef + offset} is "
+                                 f"{arr[mode, coef]} (must be finite)")
+        for mode in range(a.shape[0]):
+            if b.shape[1]:
+                radius = np.max(np.abs(np.roots(np.concatenate([[1.0], -b[mode]]))))
+                if radius > 1.0 + _POLE_TOLERANCE:
+                    raise ValueError(f"mode {mode}: coefficients b = {b[mode].tolist()} put a "
+                                     f"controller pole outside the unit circle (|z| = {radius:.6g})")
+            if loop is not None:
+                poles = closed_loop_poles(loop, a[mode], b[mode])
+                radius = np.max(np.abs(poles))
+                if radius >= 1.0:
+                    raise ValueError(f"mode {mode}: coefficients a = {a[mode].tolist()}, "
+                                     f"b = {b[mode].tolist()} make the closed loop unstable at "
+                                     f"{loop.rate_hz} Hz, {loop.delay_frames} frames delay "
+                                     f"(pole |z| = {radius:.6g})")
+        self.a = a
+        self.b = b
+        self._measurements = np.zeros_like(a)
+        self._commands = np.zeros_like(b)
+
+    @property
+    def num_modes(self) -> int:
+        return self.a.shape[0]
+
+    def reset(self) -> None:
+        """Forget the measurement and command history."""
+        self._measurements[:] = 0.0
+        self._commands[:] = 0.0
+
+    def update(self, measurement) -> np.ndarray:
+        """Take ``M_k`` (K,) and return ``C_k`` (K,)."""
+        m = np.asarray(measurement, dtype=float)
+        if m.shape != (self.num_modes,):
+            raise ValueError(f"measurement must have shape ({self.num_modes},), got {m.shape}")
+        if not np.all(np.isfinite(m)):
+            raise ValueError(f"measurement has non-finite values at modes "
+                             f"{np.nonzero(~np.isfinite(m))[0].tolist()}")
+        self._measurements = np.roll(self._measurements, 1, axis=1)
+        self._measurements[:, 0] = m
+        command = (np.einsum("km,km->k", self.a, self._measurements)
+                   + np.einsum("kn,kn->k", self.b, self._commands))
+        if self.b.shape[1]:
+            self._commands = np.roll(self._commands, 1, axis=1)
+            self._commands[:, 0] = command
+        return command
+
+
+class IntegratorBank(ArmaBank):
+    """Per-mode (leaky) integrators ``C_k = (1 - leak) C_{k-1} + g M_k``.
+
+    Parameters
+    ----------
+    gains : array_like, shape (K,)
+        Loop gains, >= 0.
+    leak : float or array_like, shape (K,)
+        Leak in [0, 1): 0 is the pure integrator.
+    loop : LoopModel, optional
+        Reject gains that make the sampled closed loop unstable.
+    """
+
+    def __init__(self, gains, leak=0.0, loop: LoopModel | None = None):
+        g = np.asarray(gains, dtype=float)
+        if g.ndim != 1:
+            raise ValueError(f"gains must be 1-D (K,), got shape {g.shape}")
+        bad = np.nonzero(~np.isfinite(g) | (g < 0))[0]
+        if bad.size:
+            raise ValueError(f"mode {bad[0]}: gain {g[bad[0]]} must be finite and >= 0")
+        leak = np.broadcast_to(np.asarray(leak, dtype=float), g.shape)
+        bad = np.nonzero(~np.isfinite(leak) | (leak < 0) | (leak >= 1))[0]
+        if bad.size:
+            raise ValueError(f"mode {bad[0]}: leak {leak[bad[0]]} must be in [0, 1)")
+        super().__init__(g[:, None], (1.0 - leak)[:, None], loop=loop)
+
+    @property
+    def gains(self) -> np.ndarray:
+        return self.a[:, 0]

@@ -1,0 +1,174 @@
+"""Transfer functions, stability boundaries and the controller sign convention."""
+import numpy as np
+import pytest
+from scipy.signal import freqz, lfilter
+
+from eclips_rtc.controllers import ArmaBank, IntegratorBank
+from eclips_rtc.transfer import (LoopModel, LoopResponse, closed_loop_poles, controller_tf,
+                                 delay_tf, integrator_loop_power, integrator_tf, is_stable,
+                                 loop_tfs, max_integrator_gain, max_integrator_gain_discrete,
+                                 max_integrator_gain_nyquist, nyquist_crossover_hz,
+                                 open_loop_tf, wfs_tf, zoh_tf)
+
+RATE_HZ = 100.0
+T_S = 1.0 / RATE_HZ
+
+
+def test_boxcar_equals_laplace_form_and_sinc():
+    f = np.array([0.3, 7.0, 25.0, 50.0, 80.0])
+    p = 2j * np.pi * f
+    laplace = (1 - np.exp(-p * T_S)) / (p * T_S)
+    np.testing.assert_allclose(wfs_tf(f, T_S), laplace, rtol=1e-12)
+    x = np.pi * f * T_S
+    np.testing.assert_allclose(np.abs(zoh_tf(f, T_S)), np.abs(np.sin(x) / x), rtol=1e-12)
+    # Half-frame lag: phase -pi f T (the DAC line of the paper drops this i).
+    np.testing.assert_allclose(np.angle(zoh_tf(f, T_S)), -x, rtol=1e-12)
+    assert wfs_tf(0.0, T_S) == pytest.approx(1.0)
+    # At Nyquist |sinc(pi/2)| = 2/pi, not the paper's 1/2 sinc.
+    assert abs(wfs_tf(50.0, T_S)) == pytest.approx(2 / np.pi)
+
+
+def test_delay_phase():
+    f = np.array([1.0, 10.0, 33.0])
+    tau = 1.5 * T_S
+    np.testing.assert_allclose(np.abs(delay_tf(f, tau)), 1.0)
+    np.testing.assert_allclose(np.unwrap(np.angle(delay_tf(f, tau))), -2 * np.pi * f * tau)
+
+
+def test_integrator_is_arma_special_case_and_matches_freqz():
+    f = np.linspace(0.5, 49.5, 37)
+    g = 0.37
+    np.testing.assert_allclose(integrator_tf(f, T_S, g), g / (1 - np.exp(-2j * np.pi * f * T_S)))
+    np.testing.assert_allclose(integrator_tf(f, T_S, g), controller_tf(f, T_S, [g], [1.0]))
+    a, b = [0.6, -0.2, 0.1], [0.7, 0.2]
+    _, h = freqz(a, np.concatenate([[1.0], -np.asarray(b)]), worN=2 * np.pi * f * T_S)
+    np.testing.assert_allclose(controller_tf(f, T_S, a, b), h, rtol=1e-12)
+
+
+def test_integrator_pole_at_zero_frequency():
+    loop = LoopModel(RATE_HZ)
+    f = np.array([0.0, 1e-6, 1e-3])
+    rejection, noise = loop_tfs(f, loop, [0.4], [1.0])
+    assert rejection[0] == 0.0 and abs(noise[0]) == pytest.approx(1.0)
+    # |H| ~ 2 pi f T / g near DC: the integrator pole gives the f^2 slope of |H|^2.
+    np.testing.assert_allclose(np.abs(rejection[1:]), 2 * np.pi * f[1:] * T_S / 0.4, rtol=1e-3)
+    assert np.abs(integrator_tf(1e-9, T_S, 0.4)) > 1e6
+
+
+def test_rejection_at_nyquist_closed_form():
+    loop = LoopModel(RATE_HZ, delay_frames=1.5)
+    g = 0.3
+    # At f = 1/(2T): z^-1 = -1, sinc^2 = 4/pi^2, total phase of WFS+DAC+delay is
+    # -pi/2 - pi/2 - 3 pi/2 = -5 pi/2, so H_ol = g/2 (4/pi^2) e^{-5i pi/2}.
+    h_ol = g / 2 * 4 / np.pi ** 2 * np.exp(-2.5j * np.pi)
+    expected = 1.0 / abs(1 + h_ol) ** 2
+    rej_sq, _ = integrator_loop_power([50.0], loop, [g])
+    assert rej_sq[0, 0] == pytest.approx(expected, rel=1e-10)
+    assert abs(open_loop_tf(50.0, loop, [g], [1.0])) == pytest.approx(abs(h_ol))
+
+
+def test_noise_tf_is_closed_loop_over_wfs():
+    loop = LoopModel(RATE_HZ)
+    f = np.linspace(0.1, 49.9, 50)
+    a, b = [0.5, 0.1, -0.05], [0.8, 0.1]
+    h_ol = open_loop_tf(f, loop, a, b)
+    rejection, noise = loop_tfs(f, loop, a, b)
+    np.testing.assert_allclose(rejection, 1 / (1 + h_ol), rtol=1e-12)
+    np.testing.assert_allclose(noise, -(h_ol / (1 + h_ol)) / wfs_tf(f, T_S), rtol=1e-12)
+
+
+def test_gradients_match_finite_differences():
+    response = LoopResponse(np.linspace(0.0, 50.0, 101), LoopModel(RATE_HZ))
+    x = np.array([0.5, 0.1, -0.05, 0.8, 0.1])
+    rej, noise, d_rej, d_noise = response.tfs_and_gradients(x[:3], x[3:])
+    for i in range(5):
+        step = np.zeros(5)
+        step[i] = 1e-7
+        rej_p, noise_p, _, _ = response.tfs_and_gradients((x + step)[:3], (x + step)[3:])
+        np.testing.assert_allclose((rej_p - rej) / 1e-7, d_rej[i], rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose((noise_p - noise) / 1e-7, d_noise[i], rtol=1e-4, atol=1e-6)
+
+
+def test_nyquist_gain_limit_for_1p5_frames():
+    loop = LoopModel(RATE_HZ, delay_frames=1.5)
+    # Phase -pi/2 - pi f (T + 2 tau) reaches -pi at f_c = 1/(2 (T + 2 tau)) = 1/(8T).
+    assert nyquist_crossover_hz(loop) == pytest.approx(RATE_HZ / 8, rel=1e-9)
+    x = np.pi / 8
+    g_closed_form = 2 * np.sin(x) / (np.sin(x) / x) ** 2
+    assert max_integrator_gain_nyquist(loop) == pytest.approx(g_closed_form, rel=1e-9)
+    assert g_closed_form == pytest.approx(0.80595, abs=1e-5)
+    # Independent of the rate: it is a statement in frames.
+    assert max_integrator_gain_nyquist(LoopModel(1000.0)) == pytest.approx(g_closed_form)
+
+
+def test_discrete_pole_limit_for_1p5_frames():
+    loop = LoopModel(RATE_HZ, delay_frames=1.5)
+    # M_k = (c_{k-2} + c_{k-3})/2: characteristic z^3 - z^2 + g/2 (z + 1), whose
+    # roots reach |z| = 1 at g = 2 (sqrt 2 - 1).
+    np.testing.assert_allclose(loop.discrete_plant(), [0, 0, 0.5, 0.5])
+    g_limit = 2 * (np.sqrt(2) - 1)
+    assert max_integrator_gain_discrete(loop) == pytest.approx(g_limit, rel=1e-9)
+    assert is_stable(loop, [0.99 * g_limit], [1.0])
+    assert not is_stable(loop, [1.01 * g_limit], [1.0])
+    poles = closed_loop_poles(loop, [0.5], [1.0])
+    np.testing.assert_allclose(np.sort_complex(poles),
+                               np.sort_complex(np.roots([1, -1, 0.25, 0.25])))
+    assert max_integrator_gain(loop) == pytest.approx(max_integrator_gain_nyquist(loop))
+
+
+def test_zero_delay_integrator_limit_is_two():
+    # Without pure delay the sampled loop is M_k = c_{k-1}: pole 1 - g, stable for g < 2.
+    assert max_integrator_gain_discrete(LoopModel(RATE_HZ, delay_frames=0.0)) == \
+        pytest.approx(2.0, rel=1e-9)
+
+
+def _fit_gain_phase(signal, omega):
+    k = np.arange(signal.size)
+    basis = np.column_stack([np.cos(omega * k), np.sin(omega * k), np.ones_like(k, dtype=float)])
+    c, s, _ = np.linalg.lstsq(basis, signal, rcond=None)[0]
+    return c - 1j * s
+
+
+@pytest.mark.parametrize("a,b", [([0.4], [1.0]), ([0.6, -0.3, 0.1], [0.5, 0.2])])
+def test_time_domain_controller_matches_transfer_function(a, b):
+    f_hz = np.array([2.0, 11.0, 31.0])
+    bank = ArmaBank(np.tile(a, (3, 1)), np.tile(b, (3, 1)))
+    frames = 4000
+    k = np.arange(frames)
+    omega = 2 * np.pi * f_hz * T_S
+    measurements = np.cos(np.outer(k, omega))
+    commands = np.array([bank.update(m) for m in measurements])
+    expected = controller_tf(f_hz, T_S, a, b)
+    for i in range(3):
+        # Skip the transient; the integrator's DC offset is absorbed by the fit.
+        response = _fit_gain_phase(commands[1000:, i], omega[i]) \
+            * np.exp(-1j * omega[i] * 1000)
+        assert abs(response) == pytest.approx(abs(expected[i]), rel=1e-6)
+        assert np.angle(response / expected[i]) == pytest.approx(0.0, abs=1e-6)
+    bank.reset()
+    out = np.array([bank.update(m) for m in measurements[:50]])
+    ref = lfilter(a, np.concatenate([[1.0], -np.asarray(b)]), measurements[:50, 0])
+    np.testing.assert_allclose(out[:, 0], ref, rtol=1e-12, atol=1e-14)
+
+
+def test_integrator_bank_and_validation():
+    bank = IntegratorBank([0.5, 0.1], leak=0.01)
+    np.testing.assert_allclose(bank.update([1.0, 2.0]), [0.5, 0.2])
+    np.testing.assert_allclose(bank.update([0.0, 0.0]), [0.495, 0.198])
+    with pytest.raises(ValueError, match="mode 1: gain"):
+        IntegratorBank([0.5, -0.1])
+    with pytest.raises(ValueError, match="mode 0: leak"):
+        IntegratorBank([0.5], leak=1.0)
+    with pytest.raises(ValueError, match="mode 1: coefficient a1 is nan"):
+        ArmaBank([[0.5, 0.0], [0.5, np.nan]], [[1.0], [1.0]])
+    with pytest.raises(ValueError, match="mode 0: coefficients b = .*outside the unit circle"):
+        ArmaBank([[0.5]], [[1.5]])
+    with pytest.raises(ValueError, match="mode 0: .*closed loop unstable"):
+        IntegratorBank([0.9], loop=LoopModel(RATE_HZ))
+    IntegratorBank([0.8], loop=LoopModel(RATE_HZ))
+    with pytest.raises(ValueError, match="shape"):
+        bank.update([1.0])
+    with pytest.raises(ValueError, match="non-finite"):
+        bank.update([1.0, np.inf])
+    with pytest.raises(ValueError, match="delay_frames"):
+        LoopModel(100.0, delay_frames=-1)
