@@ -1,0 +1,112 @@
+"""The ZWFS camera: binning to N pixels across, photon and read noise.
+
+The normalized pupil-grid intensity of a ZWFS model (``P^2`` without the dot)
+is averaged over blocks of ``n / N`` pupil-grid pixels, so a fully illuminated
+camera pixel reads 1, then scaled by ``PhotonBudget.photons_per_pixel``
+(the mean photons of such a pixel for the magnitude and exposure). Noise is
+Poisson photon noise plus Gaussian read noise (1 e- rms by default), drawn
+from a caller's ``numpy.random.Generator``; images are in electrons
+(quantum efficiency folded into the budget's throughput).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from eclips_wfs.photometry import PhotonBudget
+
+SUPPORTED_PIXELS_ACROSS = (8, 16, 32, 64, 128)
+
+
+def bin_image(image, pixels_across: int) -> np.ndarray:
+    """Mean over square blocks: (n, n) -> (N, N), n a multiple of N.
+
+    A leading batch axis is allowed: (..., n, n) -> (..., N, N).
+    """
+    img = np.asarray(image, dtype=float)
+    n = img.shape[-1]
+    if img.ndim < 2 or img.shape[-2] != n:
+        raise ValueError(f"image must end with a square (n, n) axis pair, got {img.shape}")
+    if pixels_across < 1 or n % pixels_across:
+        raise ValueError(f"pixels_across must divide the grid size {n}, got {pixels_across}")
+    f = n // pixels_across
+    return img.reshape(*img.shape[:-2], pixels_across, f, pixels_across, f).mean(axis=(-3, -1))
+
+
+class ZwfsDetector:
+    """A ZWFS model seen through a binned, noisy camera.
+
+    Parameters
+    ----------
+    model : FourierZwfs or FastZwfs
+        Anything with ``intensity(opd_m) -> (n, n)`` and ``wavelength_m``.
+    pixels_across : int
+        Camera pixels across the pupil grid (8, 16, 32, 64 or 128 for 128 px).
+    budget : PhotonBudget, optional
+        Photon budget (Table 1 defaults).
+    read_noise_e : float
+        Read noise, e- rms per pixel per frame.
+    """
+
+    def __init__(self, model, pixels_across: int = 64, budget: PhotonBudget | None = None,
+                 read_noise_e: float = 1.0):
+        n = model.grid_size_px
+        if pixels_across < 1 or n % pixels_across:
+            raise ValueError(f"pixels_across must divide the model grid ({n} px), "
+                             f"got {pixels_across}")
+        if read_noise_e < 0:
+            raise ValueError(f"read_noise_e must be >= 0, got {read_noise_e}")
+        self.model = model
+        self.pixels_across = int(pixels_across)
+        self.budget = budget if budget is not None else PhotonBudget()
+        self.read_noise_e = float(read_noise_e)
+        self._reference = bin_image(model.intensity(np.zeros((n, n))), pixels_across)
+
+    @property
+    def wavelength_m(self) -> float:
+        return self.model.wavelength_m
+
+    def normalized_image(self, opd_m) -> np.ndarray:
+        """Noiseless binned intensity (N, N), 1 for a fully lit pixel without the dot."""
+        return bin_image(self.model.intensity(opd_m), self.pixels_across)
+
+    def reference_normalized(self) -> np.ndarray:
+        """Noiseless binned intensity for a flat wavefront (N, N)."""
+        return self._reference.copy()
+
+    def photons_per_pixel(self, magnitude_v: float, exposure_s: float) -> float:
+        """Mean photons of a fully lit camera pixel in one exposure."""
+        if not exposure_s > 0:
+            raise ValueError(f"exposure_s must be > 0, got {exposure_s}")
+        return float(self.budget.photons_per_pixel(magnitude_v, exposure_s, self.pixels_across))
+
+    def reference_image_e(self, magnitude_v: float, exposure_s: float) -> np.ndarray:
+        """Noiseless reference image in electrons (N, N)."""
+        return self._reference * self.photons_per_pixel(magnitude_v, exposure_s)
+
+    def image_e(self, residual_opd_m, magnitude_v: float, exposure_s: float,
+                rng: np.random.Generator | None = None) -> np.ndarray:
+        """One camera frame in electrons (N, N).
+
+        Parameters
+        ----------
+        residual_opd_m : ndarray (n, n)
+            OPD at the sensor (after DM correction).
+        magnitude_v : float
+        exposure_s : float
+        rng : numpy.random.Generator, optional
+            Source of photon and read noise; None returns the noiseless mean.
+        """
+        mean_e = self.normalized_image(residual_opd_m) * self.photons_per_pixel(
+            magnitude_v, exposure_s)
+        if rng is None:
+            return mean_e
+        return self.add_noise(mean_e, rng)
+
+    def add_noise(self, mean_e, rng: np.random.Generator) -> np.ndarray:
+        """Poisson photon noise and Gaussian read noise on a mean image (any shape)."""
+        if not isinstance(rng, np.random.Generator):
+            raise ValueError("rng must be a numpy.random.Generator")
+        noisy = rng.poisson(np.asarray(mean_e, dtype=float)).astype(float)
+        if self.read_noise_e > 0:
+            noisy += rng.normal(0.0, self.read_noise_e, size=noisy.shape)
+        return noisy
