@@ -51,7 +51,8 @@ def test_lockstep_replays_every_frame_of_the_bag_as_the_loop_answers(ros_context
     assert [f.frame_index for f in frames] == list(range(expected.num_frames - 1))
     for f in frames[::37]:
         k = f.frame_index
-        assert seconds_from_stamp(f.header.stamp) == pytest.approx(k / RATE_HZ)
+        assert seconds_from_stamp(f.header.stamp) == pytest.approx((k + 1) / RATE_HZ)
+        assert f.exposure_start_s == pytest.approx(k / RATE_HZ)
         opd_m = from_float64_field(f.opd_m, (f.grid_size_px, f.grid_size_px))
         np.testing.assert_array_equal(opd_m, expected.exposure_averaged_opd_m(k + 1, 1 / RATE_HZ))
         assert f.basis_id == "sample_b_pca" and f.exposure_s == pytest.approx(1 / RATE_HZ)

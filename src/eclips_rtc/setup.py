@@ -24,6 +24,7 @@ setup(
     entry_points={
         'console_scripts': [
             'rtc_node = eclips_rtc.rtc_node:main',
+            'eclips_calibrate = eclips_rtc.calibrate:main',
         ],
     },
 )

@@ -1,26 +1,44 @@
-# Parameters of the whole loop, one section per node (ROS 2 parameter-file form).
-# Defaults follow the paper's Table 1 where the node models it.
+# Parameters of the whole loop in ROS 2 parameter-file form. `/**` holds what every
+# node must agree on; each node's own section follows. Defaults follow the paper's
+# Table 1 and section 4 (1.5 frames of pure delay, 1 e- read noise, 64 px WFS,
+# 1.06 lambda/D Zernike dot, 64x64 DM).
+#
+# `eclips_loop --sample B --magnitude-v 0 --rate-hz 1000 ...` writes a run folder
+# with a copy of this file completed with the run's choices and generated inputs
+# (bag, basis, calibration, optimised controllers); pass --params-file to run a
+# file of your own instead.
+/**:
+  ros__parameters:
+    rate_hz: 1000.0            # loop frame rate [Hz]; the WFS exposes for the whole frame
+    timing: lockstep           # lockstep (simulated time) or realtime (wall clock)
+    delay_frames: 1.5          # pure delay, exposure end -> DM applied [frames]
+    grid_size_px: 128          # pupil grid of the OPD frames and DM surfaces
+    pixels_across: 64          # WFS detector pixels across the pupil
+    num_modes: 10              # controlled modes (first PCA modes of the series)
+    basis_file: ""             # control basis (PcaBasis npz stored with the bag)
 telescope:
   ros__parameters:
-    rate_hz: 100.0
-    timing: realtime
-    source: placeholder
-    grid_size_px: 32
-    max_frames: 0
+    source: bag                # bag, synthetic (generated at start-up) or placeholder
+    bag_path: ""
+    replay_mode: loop
+    exposure_average: true     # publish the OPD averaged over each exposure (H_WFS)
+    max_frames: 0              # 0: run until stopped
 wfs:
   ros__parameters:
-    rate_hz: 100.0
-    grid_size_px: 32
-    magnitude_v: 5.0
+    magnitude_v: 0.0
+    read_noise_e: 1.0
+    dot_diameter_lod: 1.06
     seed: 1
 rtc:
   ros__parameters:
-    rate_hz: 100.0
-    grid_size_px: 32
-    magnitude_v: 5.0
-    gain: 0.5
-    basis_id: placeholder_tip_tilt_focus
+    calibration_file: ""       # from eclips_calibrate
+    controller_file: ""        # from the analytic optimiser; '' = integrator_gain on every mode
+    integrator_gain: 0.3
 dm:
   ros__parameters:
-    grid_size_px: 32
-    basis_id: placeholder_tip_tilt_focus
+    num_actuators_across: 64
+    stroke_m: 1.0e-6           # surface stroke of each actuator [m]
+recorder:
+  ros__parameters:
+    output_dir: runs
+    large_topic_decimation: 10 # OPD, WFS and DM frames: one in N recorded

@@ -5,13 +5,21 @@ same nodes as separate processes.
 """
 from __future__ import annotations
 
-from rclpy.parameter import Parameter, parameter_dict_from_yaml_file
+import yaml
+from rclpy.parameter import Parameter
 
 
 def node_parameters(params_file: str, node_name: str, overrides: dict | None = None) -> list[Parameter]:
-    """Parameters of ``node_name`` in ``params_file``, with ``overrides`` applied on top."""
-    messages = parameter_dict_from_yaml_file(params_file, target_nodes=[node_name])
-    values = {name: Parameter.from_parameter_msg(msg).value for name, msg in messages.items()}
+    """Parameters of ``node_name`` in ``params_file`` (its ``/**`` section, then its own), with ``overrides``.
+
+    Read with PyYAML rather than ``rclpy.parameter.parameter_dict_from_yaml_file``,
+    which turns a float such as 1e-06 into the string '1e-06'.
+    """
+    with open(params_file) as handle:
+        sections = yaml.safe_load(handle) or {}
+    values = {}
+    for key in ("/**", node_name, f"/{node_name}"):
+        values.update((sections.get(key) or {}).get("ros__parameters") or {})
     values.update(overrides or {})
     return [Parameter(name, value=value) for name, value in values.items()]
 

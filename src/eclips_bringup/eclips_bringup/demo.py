@@ -1,23 +1,35 @@
-"""The main job: a closed loop on the built-in default data, then its analysis.
+"""The main job: a closed loop on the built-in sample B, recorded, then analysed.
 
-``./eclips demo`` runs this. At the walking-skeleton stage the loop runs on
-PLACEHOLDER PHYSICS (see eclips_common.placeholder) and the analysis is the
-per-node frame accounting read from the loop's telemetry.
+Sample B of the synthetic LUVOIR-A series (9.9 pm rms), integrator on the first
+10 PCA modes with gains optimised by the analytic model, 1 kHz, 64 px Zernike
+WFS, M_V = 0 (a bright star: the paper's regime where the integrator helps), 10 s
+of loop time in lockstep (simulated time, deterministic), every node in its own
+process. The analysis then reads the run's bag and writes its report.
 """
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
-from .loop import default_params_file, run_loop
+from .loop import add_run_arguments, run_loop, spec_from_arguments
+from .nodes import LOOP_NODES, RECORDER
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--duration-s", type=float, default=5.0, help="loop run time [s]")
-    parser.add_argument("--params-file", default=None, help="ROS 2 parameter YAML for all nodes")
+    parser = argparse.ArgumentParser(prog="eclips demo", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_run_arguments(parser)
     args = parser.parse_args(argv)
-    return run_loop(args.params_file or default_params_file(), args.duration_s)
+    from eclips_analysis.analyze import main as analyze
+    from .prepare import prepare_run
+    spec = spec_from_arguments(args)
+    run_dir = (args.run_dir or Path("runs") / spec.name()).resolve()
+    params_file = prepare_run(spec, run_dir, args.bags_dir, args.cache_dir)
+    status = run_loop(str(params_file), nodes=LOOP_NODES + (RECORDER,))
+    if status != 0:
+        return status
+    return analyze([str(run_dir / "bag"), "--output-dir", str(run_dir / "report")])
 
 
 if __name__ == "__main__":

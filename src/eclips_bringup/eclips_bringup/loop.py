@@ -1,4 +1,15 @@
-"""Run the whole loop, every node in its own process: ``eclips_loop --duration-s 10``."""
+"""Run the whole loop, every node in its own process.
+
+Either from a run's choices (the inputs are generated and cached, the controllers
+optimised, a run folder written)::
+
+    eclips_loop --sample B --magnitude-v 0 --rate-hz 1000 --controller integrator \\
+                --pixels-across 64 --duration-s 10 --timing lockstep --run-dir runs/demo
+
+or from a complete parameter file of your own: ``eclips_loop --params-file my.yaml``.
+A run with ``max_frames`` (a run's duration) stops by itself once the DM has
+answered the last frame; otherwise it runs until Ctrl-C or ``--wall-time-s``.
+"""
 from __future__ import annotations
 
 import argparse
@@ -6,8 +17,8 @@ import os
 import signal
 import sys
 import time
-
-from ament_index_python.packages import get_package_share_directory
+from dataclasses import fields
+from pathlib import Path
 
 from eclips_common.isolation import allocate_domain_id, isolated_environment
 
@@ -16,38 +27,38 @@ from .nodes import LOOP_NODES
 from .supervisor import Supervisor
 
 
-def default_params_file() -> str:
-    return os.path.join(get_package_share_directory("eclips_bringup"), "config", "loop.yaml")
+def run_loop(params_file: str, wall_time_s: float = 0.0, domain_id: int | None = None,
+             nodes=LOOP_NODES) -> int:
+    """Start the loop, run it until it finishes, a signal, or ``wall_time_s``; stop it.
 
-
-def run_loop(params_file: str, duration_s: float, domain_id: int | None = None) -> int:
-    """Start the loop, run it ``duration_s`` (until a signal if 0), stop it. Returns an exit status."""
+    Returns an exit status: 0 when every node stopped cleanly.
+    """
     if not os.path.isfile(params_file):
         print(f"eclips_loop: parameter file not found: {params_file}", file=sys.stderr)
         return 2
     domain_id = allocate_domain_id() if domain_id is None else domain_id
-    supervisor = Supervisor(LOOP_NODES, params_file, isolated_environment(domain_id))
+    supervisor = Supervisor(nodes, params_file, isolated_environment(domain_id))
     stop_requested = []
 
     def request_stop(signum, _frame):
         stop_requested.append(signum)
 
     previous = {s: signal.signal(s, request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    print(f"eclips_loop: starting {len(LOOP_NODES)} nodes on ROS domain {domain_id} "
+    print(f"eclips_loop: starting {len(nodes)} nodes on ROS domain {domain_id} "
           f"(localhost only), parameters {params_file}", flush=True)
     monitor = StatusMonitor(domain_id)
-    names = {spec.name for spec in LOOP_NODES}
+    names = {spec.name for spec in nodes}
     announced = []
 
     def should_stop() -> bool:
         if not announced and names <= set(monitor.latest):
             announced.append(True)
             print(f"eclips_loop: all {len(names)} nodes running", flush=True)
-        return bool(stop_requested)
+        return bool(stop_requested) or monitor.finished()
 
     try:
         supervisor.start()
-        exited = supervisor.wait(duration_s, should_stop=should_stop)
+        exited = supervisor.wait(wall_time_s, should_stop=should_stop)
     finally:
         statuses = supervisor.stop()
         for s, handler in previous.items():
@@ -65,13 +76,43 @@ def run_loop(params_file: str, duration_s: float, domain_id: int | None = None) 
     return 0 if all(code in (0, -signal.SIGINT) for code in statuses.values()) else 1
 
 
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """Flags for every field of RunSpec, with its defaults."""
+    from .prepare import RunSpec
+    for f in fields(RunSpec):
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(f.default, bool):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
+        else:
+            parser.add_argument(flag, type=type(f.default), default=f.default, help=f"(default {f.default})")
+    parser.add_argument("--run-dir", type=Path, default=None, help="run folder (default runs/<run name>)")
+    parser.add_argument("--bags-dir", type=Path, default=Path("bags"))
+    parser.add_argument("--cache-dir", type=Path, default=Path("runs/cache"))
+
+
+def spec_from_arguments(args):
+    from .prepare import RunSpec
+    return RunSpec(**{f.name: getattr(args, f.name) for f in fields(RunSpec)})
+
+
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--params-file", default=None, help="ROS 2 parameter YAML for all nodes")
-    parser.add_argument("--duration-s", type=float, default=0.0, help="run time; 0 = until Ctrl-C")
+    parser = argparse.ArgumentParser(prog="eclips_loop", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--params-file", default=None, help="run this parameter file as it is")
+    parser.add_argument("--wall-time-s", type=float, default=0.0, help="stop after this long (0: when finished)")
     parser.add_argument("--domain-id", type=int, default=None, help="ROS domain (default: a free one)")
+    add_run_arguments(parser)
     args = parser.parse_args(argv)
-    return run_loop(args.params_file or default_params_file(), args.duration_s, args.domain_id)
+    if args.params_file:
+        return run_loop(args.params_file, args.wall_time_s, args.domain_id)
+    from .prepare import prepare_run
+    try:
+        spec = spec_from_arguments(args)
+        params_file = prepare_run(spec, args.run_dir or Path("runs") / spec.name(), args.bags_dir, args.cache_dir)
+    except (ValueError, OSError) as exc:
+        print(f"eclips_loop: error: {exc}", file=sys.stderr)
+        return 2
+    return run_loop(str(params_file), args.wall_time_s, args.domain_id)
 
 
 if __name__ == "__main__":

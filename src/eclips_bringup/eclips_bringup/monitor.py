@@ -35,6 +35,12 @@ class StatusMonitor:
         self.node.destroy_node()
         self.context.try_shutdown()
 
+    def finished(self) -> bool:
+        """The telescope has published its last frame and the DM has answered it."""
+        telescope, dm = self.latest.get("telescope"), self.latest.get("dm")
+        return (telescope is not None and dm is not None and telescope.state == "finished"
+                and dm.frames_processed >= telescope.frames_processed)
+
     def summary(self) -> str:
         """A table of the frame accounting of every node seen."""
         lines = [f"{'node':<12}{'state':<12}{'processed':>10}{'rejected':>10}{'late':>8}{'lost':>8}"

@@ -4,7 +4,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 
-from ament_index_python.packages import PackageNotFoundError, get_package_prefix
+from ament_index_python.packages import PackageNotFoundError, get_package_prefix, get_package_share_directory
 
 
 @dataclass(frozen=True)
@@ -20,6 +20,7 @@ LOOP_NODES = (
     NodeSpec("eclips_wfs", "wfs_node", "wfs"),
     NodeSpec("eclips_disturbance", "telescope_node", "telescope"),
 )
+RECORDER = NodeSpec("eclips_analysis", "recorder_node", "recorder")
 
 
 def executable_path(package: str, executable: str) -> str:
@@ -39,3 +40,8 @@ def executable_path(package: str, executable: str) -> str:
     if not (os.path.isfile(path) and os.access(path, os.X_OK)):
         raise FileNotFoundError(f"no executable '{executable}' in package '{package}' ({path})")
     return path
+
+
+def default_params_file() -> str:
+    """The installed parameter file of the loop (Table 1 defaults)."""
+    return os.path.join(get_package_share_directory("eclips_bringup"), "config", "loop.yaml")

@@ -72,7 +72,7 @@ class LoopNode(Node):
         self._status_pub.publish(self.status())
 
 
-def make_executor():
+def make_executor(context=None):
     """The executor the nodes spin in.
 
     The C++-backed EventsExecutor held a 1 kHz four-process chain on two cores where
@@ -81,9 +81,9 @@ def make_executor():
     """
     try:
         from rclpy.experimental import EventsExecutor
-        return EventsExecutor()
     except ImportError:
-        return rclpy.executors.SingleThreadedExecutor()
+        return rclpy.executors.SingleThreadedExecutor(context=context)
+    return EventsExecutor(context=context)
 
 
 def run_node(node_class, args=None) -> int:

@@ -37,7 +37,7 @@ class Param:
         descriptor = ParameterDescriptor(name=self.name, description=self.description,
                                          read_only=self.read_only)
         if self.choices:
-            descriptor.additional_constraints = "one of: " + ", ".join(self.choices)
+            descriptor.additional_constraints = "one of: " + ", ".join(map(str, self.choices))
         if self.min_value is not None or self.max_value is not None:
             lo = self.min_value if self.min_value is not None else -1e300
             hi = self.max_value if self.max_value is not None else 1e300

@@ -33,6 +33,29 @@ def is_valid_bag(path: Path, num_frames: int) -> bool:
         return False
 
 
+def write_sample_bag(folder: Path, sample: str, duration_s: float = DEFAULT_DURATION_S,
+                     rate_hz: float = DEFAULT_RATE_HZ, grid_size_px: int = DEFAULT_GRID_SIZE_PX,
+                     seed: int = DEFAULT_SEED, msg_dir: Path | None = None, force: bool = False) -> Path:
+    """Write (or keep, when present and valid) the bag of one synthetic sample.
+
+    Raises
+    ------
+    FileExistsError
+        If a bag is there but invalid and ``force`` is not set.
+    """
+    path = Path(folder) / bag_name(sample)
+    if path.exists() and not force:
+        if is_valid_bag(path, int(round(duration_s * rate_hz))):
+            return path
+        raise FileExistsError(f"{path} exists but is not a valid {int(round(duration_s * rate_hz))}-frame "
+                              "bag (use --force to rewrite it)")
+    series = generate_sample(sample, duration_s, rate_hz, grid_size_px, seed)
+    if path.exists():
+        shutil.rmtree(path)
+    bags.write_opd_bag(path, series, basis=pca(series), msg_dir=msg_dir, progress=True)
+    return path
+
+
 def make_bags_main(argv: list[str] | None = None) -> int:
     """Write the default bags; returns the exit status."""
     parser = argparse.ArgumentParser(description="Write the synthetic telescope OPD bags.")
@@ -45,27 +68,20 @@ def make_bags_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--msg-dir", type=Path, help="eclips_msgs .msg folder (default: ament index)")
     parser.add_argument("--force", action="store_true", help="rewrite bags already present")
     args = parser.parse_args(argv)
-    num_frames = int(round(args.duration_s * args.rate_hz))
     status = 0
     for sample in args.samples:
-        path = args.folder / bag_name(sample)
-        if path.exists() and not args.force:
-            if is_valid_bag(path, num_frames):
-                print(f"{path}: present and valid, skipped")
-            else:
-                print(f"error: {path} exists but is not a valid {num_frames}-frame bag "
-                      "(use --force to rewrite it)", file=sys.stderr)
-                status = 1
-            continue
+        existed = (args.folder / bag_name(sample)).exists() and not args.force
         try:
-            series = generate_sample(sample, args.duration_s, args.rate_hz, args.grid_size_px, args.seed)
-            if path.exists():
-                shutil.rmtree(path)
-            bags.write_opd_bag(path, series, basis=pca(series), msg_dir=args.msg_dir, progress=True)
+            path = write_sample_bag(args.folder, sample, args.duration_s, args.rate_hz,
+                                    args.grid_size_px, args.seed, args.msg_dir, args.force)
+        except FileExistsError as error:
+            print(f"error: {error}", file=sys.stderr)
+            status = 1
+            continue
         except (ValueError, FileNotFoundError, OSError) as error:
             print(f"error: {sample}: {error}", file=sys.stderr)
             return 2
-        print(f"{path}: written")
+        print(f"{path}: {'present and valid, skipped' if existed else 'written'}")
     return status
 
 

@@ -11,6 +11,7 @@ temporal variances (the paper's orthonormal-basis identity).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -70,10 +71,19 @@ class PcaBasis:
         """Share of the variance the basis leaves out (0 for a complete basis)."""
         return max(0.0, 1.0 - float(self.variance_fraction.sum()))
 
-    def project(self, opd_m: np.ndarray) -> np.ndarray:
-        """Coefficients (..., K) of OPD maps (..., n, n) [m rms], mean removed."""
-        pixels = (opd_m - self.mean_opd_m)[..., self.mask]
-        return pixels @ self.modes_m[:, self.mask].T / self.mask.sum()
+    @cached_property
+    def _projector(self) -> np.ndarray:
+        # (P, K) over the mask, contiguous: a projection is one matrix product.
+        return np.ascontiguousarray(self.modes_m[:, self.mask].T / self.mask.sum())
+
+    def project(self, opd_m: np.ndarray, remove_mean: bool = True) -> np.ndarray:
+        """Coefficients (..., K) of OPD maps (..., n, n) [m rms].
+
+        ``remove_mean`` subtracts the series' temporal mean first (coefficients of
+        the series itself); leave it False for differences such as a residual.
+        """
+        pixels = (opd_m - self.mean_opd_m if remove_mean else opd_m)[..., self.mask]
+        return pixels @ self._projector
 
     def reconstruct(self, coefficients_m: np.ndarray) -> np.ndarray:
         """OPD maps (..., n, n) from coefficients (..., K), mean added back."""

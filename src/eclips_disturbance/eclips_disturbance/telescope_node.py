@@ -1,19 +1,22 @@
 """Telescope node: publishes the disturbance OPD at the loop rate.
 
-Sources: the built-in synthetic LUVOIR-A samples (generated at start-up, seeded),
-a rosbag2 bag of OpdFrame messages, or the walking skeleton's placeholder.
+Sources: the built-in synthetic LUVOIR-A samples (generated at start-up, seeded)
+or a rosbag2 bag of OpdFrame messages.
 
 Timing:
 
 - ``realtime``: a wall-clock timer at ``rate_hz``; frames are stamped with the
   wall clock. A tick that comes more than half a period late is counted in
   ``frames_late`` (the frame is still published: the series never skips).
-- ``lockstep``: simulated time. Frame k is stamped k / rate_hz and published as
+- ``lockstep``: simulated time. Frame k is stamped (k + 1) / rate_hz, the end of
+  its exposure, and published as
   soon as the loop has answered frame k - 1 - ``lockstep_lookahead_frames`` (a
   DmSurface message carries the WFS frame it answers). The loop then runs as fast
   as the slowest node, and the published series does not depend on timing.
 
-Frame k covers the exposure window [k, k + 1) / rate_hz. With
+Frame k covers the exposure window [k, k + 1) / rate_hz in lockstep, and the
+period that ended at the tick in real time; the stamp and ``exposure_start_s``
+say which (simulated seconds, or wall-clock seconds in real time). With
 ``exposure_average`` the OPD is the boxcar mean over that window (the paper's
 H_WFS), otherwise the instantaneous OPD at its end.
 """
@@ -24,7 +27,6 @@ import time
 from eclips_common.msgconv import stamp_from_seconds, to_float64_field
 from eclips_common.node import LoopNode, run_node
 from eclips_common.params import Param, ParameterError, declare_parameters
-from eclips_common.placeholder import placeholder_basis, placeholder_opd_m
 from eclips_common.qos import LOOP_QOS, TOPIC_DM_SURFACE, TOPIC_OPD
 from eclips_msgs.msg import DmSurface, OpdFrame
 
@@ -38,7 +40,7 @@ PARAMS = [
           choices=("realtime", "lockstep")),
     Param("lockstep_lookahead_frames", 2, "frames published ahead of the last answered one (lockstep)",
           min_value=0, max_value=100),
-    Param("source", "synthetic", "disturbance source", choices=("synthetic", "bag", "placeholder")),
+    Param("source", "synthetic", "disturbance source", choices=("synthetic", "bag")),
     Param("sample", "B", "synthetic sample", choices=tuple(SAMPLE_NAMES)),
     Param("series_duration_s", 20.0, "length of the synthetic series [s]", min_value=0.1, max_value=3600.0),
     Param("series_rate_hz", 400.0, "sampling rate of the synthetic series [Hz]", min_value=1.0, max_value=100000.0),
@@ -50,6 +52,7 @@ PARAMS = [
     Param("speed", 1.0, "series seconds per loop second", min_value=1e-3, max_value=1e3),
     Param("exposure_average", True, "publish the OPD averaged over each frame's exposure"),
     Param("max_frames", 0, "stop publishing after this many frames (0: never)", min_value=0),
+    Param("min_subscribers", 1, "OPD subscribers (WFS, recorder) to wait for before frame 0", min_value=0),
 ]
 
 
@@ -62,23 +65,15 @@ class TelescopeNode(LoopNode):
         self.frame_index = 0
         self.last_answered = -1
         self.pub = self.create_publisher(OpdFrame, TOPIC_OPD, LOOP_QOS)
-        if self.p["timing"] == "realtime":
-            self.t0_s = None
-            self.timer = self.create_timer(self.period_s, self.tick)
-        else:
-            self.create_subscription(DmSurface, TOPIC_DM_SURFACE, self.on_answer, LOOP_QOS)
-            # Lockstep starts once the loop is connected (nothing would answer before).
-            self.timer = self.create_timer(0.05, self.start_lockstep)
+        self.t0_s = None
+        self.started = False
+        self.create_subscription(DmSurface, TOPIC_DM_SURFACE, self.on_answer, LOOP_QOS)
+        # Frame 0 waits until the loop (and the recorder) are connected: frames
+        # published before would be lost to them.
+        self.timer = self.create_timer(0.05, self.start)
 
     def _build_source(self) -> None:
         p = self.p
-        if p["source"] == "placeholder":
-            self.get_logger().warning("PLACEHOLDER PHYSICS: sinusoidal low-order modes on a disk")
-            modes_m, _ = placeholder_basis(p["grid_size_px"])
-            self.opd_of = lambda k: placeholder_opd_m(k * self.period_s, modes_m)
-            self.pupil_id, self.basis_id = f"placeholder_disk_{p['grid_size_px']}px", ""
-            self.pixel_scale_m = 15.0 / p["grid_size_px"]
-            return
         if p["source"] == "synthetic":
             series = generate_sample(p["sample"], duration_s=p["series_duration_s"],
                                      rate_hz=p["series_rate_hz"], grid_size_px=p["grid_size_px"],
@@ -106,20 +101,21 @@ class TelescopeNode(LoopNode):
     def _finished(self) -> bool:
         p = self.p
         limit = p["max_frames"]
-        if p["source"] != "placeholder" and self.source.num_frames is not None:
+        if self.source.num_frames is not None:
             # Frame k ends at source sample k + 1: a "once" replay has one frame less.
             available = self.source.num_frames - 1
             limit = min(limit or available, available)
         return bool(limit) and self.frame_index >= limit
 
-    def publish_frame(self, stamp_s: float) -> None:
+    def publish_frame(self, exposure_end_s: float) -> None:
+        """Publish the frame whose exposure ends at ``exposure_end_s`` (simulated or wall clock)."""
         started = time.perf_counter()
         k = self.frame_index
         msg = OpdFrame(frame_index=k, grid_size_px=0, pixel_scale_m=self.pixel_scale_m,
                        pupil_id=self.pupil_id, basis_id=self.basis_id,
-                       exposure_start_s=k * self.period_s,
+                       exposure_start_s=exposure_end_s - self.period_s,
                        exposure_s=self.period_s if self.p["exposure_average"] else 0.0)
-        msg.header.stamp = stamp_from_seconds(stamp_s)
+        msg.header.stamp = stamp_from_seconds(exposure_end_s)
         msg.header.frame_id = "pupil"
         opd_m = self.opd_of(k)
         msg.grid_size_px = opd_m.shape[0]
@@ -140,20 +136,26 @@ class TelescopeNode(LoopNode):
             self.frames_late += 1
         self.publish_frame(now_s)
 
-    def start_lockstep(self) -> None:
-        if self.pub.get_subscription_count() == 0 or self.count_publishers(TOPIC_DM_SURFACE) == 0:
+    def start(self) -> None:
+        if (self.pub.get_subscription_count() < self.p["min_subscribers"]
+                or self.count_publishers(TOPIC_DM_SURFACE) == 0):
             return
         self.timer.cancel()
-        self.publish_allowed()
+        self.started = True
+        if self.p["timing"] == "realtime":
+            self.timer = self.create_timer(self.period_s, self.tick)
+        else:
+            self.publish_allowed()
 
     def on_answer(self, msg: DmSurface) -> None:
         self.last_answered = max(self.last_answered, msg.answers_frame_index)
-        self.publish_allowed()
+        if self.p["timing"] == "lockstep" and self.started:
+            self.publish_allowed()
 
     def publish_allowed(self) -> None:
         while (not self._finished()
                and self.frame_index <= self.last_answered + 1 + self.p["lockstep_lookahead_frames"]):
-            self.publish_frame(self.frame_index * self.period_s)
+            self.publish_frame((self.frame_index + 1) * self.period_s)
         if self._finished():
             self.state = "finished"
 

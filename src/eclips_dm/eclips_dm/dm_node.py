@@ -1,20 +1,39 @@
-"""DM node: applies each command and publishes the surface it gives."""
+"""DM node: applies each command a pure delay after the exposure it answers, and holds it.
+
+The command answering the exposure that ended at t_e takes effect at
+t_e + delay_frames / rate_hz and is held until the next one (zero-order hold).
+
+- ``lockstep``: time is simulated: the surface is published at once, stamped with
+  that application time; the WFS weights it into the exposures it overlaps.
+- ``realtime``: a one-shot timer applies it at that wall-clock time; a command that
+  arrives after its application time is applied at once and counted late.
+"""
 from __future__ import annotations
 
 import time
 
-import numpy as np
-
 from eclips_common.msgconv import from_float64_field, stamp_from_seconds, to_float64_field
 from eclips_common.node import LoopNode, run_node
-from eclips_common.params import Param, declare_parameters
-from eclips_common.placeholder import placeholder_basis
+from eclips_common.params import Param, ParameterError, declare_parameters
 from eclips_common.qos import LOOP_QOS, TOPIC_COMMAND, TOPIC_DM_SURFACE
+from eclips_disturbance.pca import PcaBasis
+from eclips_disturbance.pupil import make_luvoir_a_pupil
 from eclips_msgs.msg import DmCommand, DmSurface
 
+from .dm import DeformableMirror, ModalDm
+from .driver import DmDriver
+
 PARAMS = [
-    Param("grid_size_px", 32, "pixels across the pupil grid", min_value=8, max_value=256),
-    Param("basis_id", "placeholder_tip_tilt_focus", "control basis the commands must use"),
+    Param("rate_hz", 100.0, "loop frame rate [Hz]", min_value=1.0, max_value=10000.0),
+    Param("timing", "realtime", "realtime (wall clock) or lockstep (simulated time)",
+          choices=("realtime", "lockstep")),
+    Param("delay_frames", 1.5, "pure delay from exposure end to DM application [frames]",
+          min_value=0.0, max_value=10.0),
+    Param("grid_size_px", 128, "pixels across the pupil grid", min_value=8, max_value=256),
+    Param("basis_file", "", "control basis (PcaBasis npz): the modes the commands are in"),
+    Param("num_modes", 10, "controlled modes (the first of the basis)", min_value=1, max_value=10000),
+    Param("num_actuators_across", 64, "actuators across the pupil", min_value=2, max_value=256),
+    Param("stroke_m", 1e-6, "surface stroke limit of each actuator [m]", min_value=1e-12, max_value=1e-3),
 ]
 
 
@@ -22,31 +41,69 @@ class DmNode(LoopNode):
     def __init__(self, **node_kwargs):
         super().__init__("dm", **node_kwargs)
         self.p = declare_parameters(self, PARAMS)
-        self.get_logger().warning("PLACEHOLDER PHYSICS: modal DM with exact mode shapes")
-        self.modes_m, _ = placeholder_basis(self.p["grid_size_px"])
+        self.driver, self.basis_id = self._build_driver()
+        self.pupil_id = f"luvoir_a_{self.p['grid_size_px']}px"
+        self.pending_timers = []
         self.pub = self.create_publisher(DmSurface, TOPIC_DM_SURFACE, LOOP_QOS)
         self.create_subscription(DmCommand, TOPIC_COMMAND, self.on_command, LOOP_QOS)
 
+    def _build_driver(self) -> tuple[DmDriver, str]:
+        p, name = self.p, self.get_name()
+        if not p["basis_file"]:
+            raise ParameterError(name, "basis_file", "must be set")
+        try:
+            basis = PcaBasis.load(p["basis_file"])
+        except (OSError, KeyError, ValueError) as exc:
+            raise ParameterError(name, "basis_file", f"could not be read: {exc}") from exc
+        n = p["grid_size_px"]
+        if basis.modes_m.shape[1:] != (n, n):
+            raise ParameterError(name, "basis_file", f"holds modes of shape {basis.modes_m.shape[1:]}, "
+                                 f"grid_size_px is {n}")
+        if p["num_modes"] > basis.num_modes:
+            raise ParameterError(name, "num_modes", f"is {p['num_modes']}, the basis has {basis.num_modes}")
+        mirror = DeformableMirror(make_luvoir_a_pupil(n), p["num_actuators_across"], p["stroke_m"])
+        modal = ModalDm(mirror, basis.modes_m[:p["num_modes"]])
+        return DmDriver(modal, p["delay_frames"], 1.0 / p["rate_hz"]), basis.basis_id
+
     def on_command(self, msg: DmCommand) -> None:
         started = time.perf_counter()
-        if msg.space != DmCommand.MODAL or msg.basis_id != self.p["basis_id"]:
-            self.count_rejected(f"command {msg.frame_index}: basis '{msg.basis_id}' "
-                                f"space {msg.space}, expected modal '{self.p['basis_id']}'")
+        if msg.space != DmCommand.MODAL or msg.basis_id != self.basis_id:
+            self.count_rejected(f"command {msg.frame_index}: basis '{msg.basis_id}' space {msg.space}, "
+                                f"expected modal '{self.basis_id}'")
             return
         try:
-            values_m = from_float64_field(msg.values_m, (len(self.modes_m),), name="DmCommand.values_m")
+            values_m = from_float64_field(msg.values_m, (self.driver.num_modes,), name="DmCommand.values_m")
         except ValueError as exc:
-            self.count_rejected(str(exc))
+            self.count_rejected(f"command {msg.frame_index}: {exc}")
             return
-        applied_s = time.time()
-        out = DmSurface(command_frame_index=msg.frame_index, answers_frame_index=msg.answers_frame_index,
-                        applied_time_s=applied_s, grid_size_px=self.p["grid_size_px"],
-                        pixel_scale_m=15.0 / self.p["grid_size_px"],
-                        pupil_id=f"placeholder_disk_{self.p['grid_size_px']}px")
-        out.header.stamp = stamp_from_seconds(applied_s)
-        out.opd_m = to_float64_field(np.tensordot(values_m, self.modes_m, axes=1))
-        self.pub.publish(out)
+        opd_m, clipped = self.driver.opd_m(values_m)
+        apply_s = self.driver.apply_time_s(msg.exposure_end_s)
+        if self.p["timing"] == "lockstep":
+            self.publish_surface(msg, opd_m, clipped, apply_s)
+        else:
+            wait_s = apply_s - time.time()
+            if wait_s <= 0:
+                self.frames_late += 1
+                self.publish_surface(msg, opd_m, clipped, time.time())
+            else:
+                self.schedule(wait_s, lambda: self.publish_surface(msg, opd_m, clipped, time.time()))
         self.count_processed(msg.answers_frame_index, started)
+
+    def schedule(self, wait_s: float, action) -> None:
+        def fire():
+            timer.cancel()
+            self.destroy_timer(timer)
+            action()
+        timer = self.create_timer(wait_s, fire)
+
+    def publish_surface(self, command: DmCommand, opd_m, clipped: int, applied_s: float) -> None:
+        out = DmSurface(command_frame_index=command.frame_index,
+                        answers_frame_index=command.answers_frame_index, applied_time_s=applied_s,
+                        grid_size_px=opd_m.shape[0], pixel_scale_m=15.0 / opd_m.shape[0],
+                        pupil_id=self.pupil_id, clipped_actuators=clipped)
+        out.header.stamp = stamp_from_seconds(applied_s)
+        out.opd_m = to_float64_field(opd_m)
+        self.pub.publish(out)
 
 
 def main(args=None):

@@ -61,7 +61,8 @@ class ArmaBank:
                                      f"controller pole outside the unit circle (|z| = {radius:.6g})")
             if loop is not None:
                 poles = closed_loop_poles(loop, a[mode], b[mode])
-                radius = np.max(np.abs(poles))
+                # An uncontrolled mode (a = 0, b = 0) has no closed-loop dynamics.
+                radius = np.max(np.abs(poles)) if poles.size else 0.0
                 if radius >= 1.0:
                     raise ValueError(f"mode {mode}: coefficients a = {a[mode].tolist()}, "
                                      f"b = {b[mode].tolist()} make the closed loop unstable at "

@@ -1,34 +1,45 @@
 """The loop closes end to end: in-process for frame accounting, as processes for start/stop."""
-import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 from rclpy.node import Node
 
 from eclips_bringup.composition import compose
-from eclips_bringup.loop import default_params_file
-from eclips_common.qos import LOOP_QOS, TOPIC_DM_SURFACE
-from eclips_msgs.msg import DmSurface
+from eclips_bringup.prepare import RunSpec, prepare_run
+from eclips_common.isolation import allocate_domain_id
+from eclips_common.qos import LOOP_QOS, TOPIC_DM_SURFACE, TOPIC_OPD
+from eclips_msgs.msg import DmSurface, OpdFrame
 
 N_FRAMES = 60
+SMALL = dict(rate_hz=100.0, grid_size_px=64, pixels_across=32, series_duration_s=4.0, record=False)
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("loop")
+    spec = RunSpec(duration_s=N_FRAMES / SMALL["rate_hz"], **SMALL)
+    return root, prepare_run(spec, root / "run", bags_dir=root / "bags", cache_dir=root / "cache")
 
 
 @pytest.mark.parametrize("timing", ["realtime", "lockstep"])
-def test_closed_loop_delivers_every_frame_in_order(ros_context, spin_until, timing):
-    nodes = compose(ros_context, default_params_file(),
-                    {"telescope": {"max_frames": N_FRAMES, "timing": timing}})
+def test_closed_loop_delivers_every_frame_in_order(ros_context, spin_until, small_run, timing):
     probe = Node("probe", context=ros_context)
     answered = []
     probe.create_subscription(DmSurface, TOPIC_DM_SURFACE,
                               lambda msg: answered.append(msg.answers_frame_index), LOOP_QOS)
-    assert spin_until(nodes + [probe], lambda: len(answered) >= N_FRAMES, timeout_s=30)
+    # The probe also listens to the OPD so that the telescope waits for it too.
+    probe.create_subscription(OpdFrame, TOPIC_OPD, lambda msg: None, LOOP_QOS)
+    overrides = {name: {"timing": timing} for name in ("wfs", "rtc", "dm")}
+    overrides["telescope"] = {"timing": timing, "min_subscribers": 2}
+    nodes = compose(ros_context, str(small_run[1]), overrides)
+    assert spin_until([probe] + nodes, lambda: len(answered) >= N_FRAMES, timeout_s=60)
     assert answered == list(range(N_FRAMES))
     for node in nodes:
-        assert node.frames_rejected == 0, node.get_name()
+        assert (node.frames_rejected, node.frames_lost) == (0, 0), node.get_name()
+        assert node.frames_processed == N_FRAMES, node.get_name()
 
 
 def test_out_of_range_parameter_is_refused_by_name():
@@ -57,12 +68,17 @@ def _loop_children(domain_id):
     return pids
 
 
-@pytest.mark.parametrize("stop", ["duration", "sigint"])
-def test_loop_processes_start_and_stop_cleanly(stop):
-    from eclips_common.isolation import allocate_domain_id
+@pytest.mark.parametrize("stop", ["finished", "sigint"])
+def test_loop_processes_start_and_stop_cleanly(small_run, stop):
+    root, _ = small_run
     domain_id = allocate_domain_id()
     args = [sys.executable, "-m", "eclips_bringup.loop", "--domain-id", str(domain_id),
-            "--duration-s", "4" if stop == "duration" else "0"]
+            "--run-dir", str(root / f"cli_{stop}"), "--bags-dir", str(root / "bags"),
+            "--cache-dir", str(root / "cache"), "--no-record",
+            "--duration-s", "2" if stop == "finished" else "600"]
+    for name, value in SMALL.items():
+        if name != "record":
+            args += ["--" + name.replace("_", "-"), str(value)]
     process = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines = []
     if stop == "sigint":
@@ -72,8 +88,11 @@ def test_loop_processes_start_and_stop_cleanly(stop):
                 break
         assert len(_loop_children(domain_id)) == 4
         process.send_signal(signal.SIGINT)
-    output, _ = process.communicate(timeout=60)
+    output, _ = process.communicate(timeout=120)
     output = "".join(lines) + output
     assert process.returncode == 0, output
     assert "'telescope': 0" in output
     assert _loop_children(domain_id) == []
+    if stop == "finished":
+        dm_line = next(line for line in output.splitlines() if line.startswith("dm "))
+        assert dm_line.split()[2] == "200"

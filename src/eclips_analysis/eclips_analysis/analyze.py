@@ -1,0 +1,462 @@
+"""Offline analysis of run bags: ``eclips_analyze RUN_BAG [RUN_BAG ...] -o OUT``.
+
+For each run: the modal time series of the true residual (``ModalVector`` with
+quantity TRUE_RESIDUAL, the ground-truth residual projected on the control
+basis), of the open-loop disturbance (DISTURBANCE) and of the RTC's estimate
+(RECONSTRUCTED_RESIDUAL); one-sided Welch PSDs [m^2/Hz] before (disturbance)
+and after (true residual) correction, per mode and in total; rms per mode and
+total; the dark-hole mean normalized intensity over time and its long-exposure
+mean (the paper's Eq. 10, :class:`~eclips_analysis.contrast_model.ModalContrastModel`);
+and, where :func:`predict` can, the analytic model's prediction beside it.
+
+Series are found by message type and ``quantity``, not by topic name, so bags
+written by ``ros2 bag record`` with remapped topics work as long as they carry
+eclips_msgs types. A bag whose writer was killed (no ``metadata.yaml``) is
+rebuilt first with :func:`eclips_analysis.recording.recover_bag`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
+from scipy.signal import welch
+from tqdm import tqdm
+
+from .contrast_model import ModalContrastModel, stand_in_model
+from .recording import KEY_CONFIG_YAML, KEY_GAPS, METADATA_FILENAME, RecoveryReport, recover_bag
+
+MODAL_VECTOR = "eclips_msgs/msg/ModalVector"
+#: Roles of the series, by the ModalVector constant naming their quantity.
+ROLES = {"residual": "TRUE_RESIDUAL", "disturbance": "DISTURBANCE",
+         "reconstructed": "RECONSTRUCTED_RESIDUAL"}
+CORONAGRAPHS = ("auto", "stand_in", "aplc", "perfect")
+
+
+class NotAnEclipsRun(ValueError):
+    """A bag the analysis cannot use, with what is missing."""
+
+
+@dataclass
+class ModalRecord:
+    """One ModalVector series as recorded, in frame order.
+
+    Attributes
+    ----------
+    topic, quantity, basis_id : str
+    frame_index : ndarray of int, shape (T,)
+    time_s : ndarray, shape (T,)
+        Header stamps (simulated or wall-clock time).
+    coefficients_m : ndarray, shape (T, K)
+    bag_time_ns : ndarray of int, shape (T,)
+        Receive times stored in the bag (the time base of recorded gaps).
+    """
+
+    topic: str
+    quantity: str
+    basis_id: str
+    frame_index: np.ndarray
+    time_s: np.ndarray
+    coefficients_m: np.ndarray
+    bag_time_ns: np.ndarray
+
+
+@dataclass
+class RunData:
+    """What :func:`load_run` reads from one bag."""
+
+    path: Path
+    name: str
+    custom_data: dict
+    records: dict[str, ModalRecord]
+    gaps: list = field(default_factory=list)
+    recovery: RecoveryReport | None = None
+
+    @property
+    def config(self) -> dict | None:
+        """The run's parameter YAML, parsed, or None if the bag holds none."""
+        text = self.custom_data.get(KEY_CONFIG_YAML, "")
+        return yaml.safe_load(text) if text else None
+
+
+def _collect(reader, connections, progress: bool, name: str) -> dict[str, dict]:
+    raw = {}
+    total = sum(c.msgcount for c in connections)
+    for connection, bag_time_ns, data in tqdm(reader.messages(connections=connections), total=total,
+                                              unit="msg", disable=not progress, desc=name):
+        msg = reader.deserialize(data, connection.msgtype)
+        entry = raw.setdefault(msg.quantity, {"topic": connection.topic, "basis_id": msg.basis_id,
+                                              "rows": []})
+        entry["rows"].append((msg.frame_index, msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec,
+                              bag_time_ns, np.array(msg.coefficients_m, dtype=float)))
+    return raw
+
+
+def load_run(path: str | Path, *, recover: bool = True, progress: bool = False) -> RunData:
+    """Read the modal series of one run bag.
+
+    Parameters
+    ----------
+    path : path
+        rosbag2 bag directory (MCAP or sqlite3).
+    recover : bool
+        Rebuild a bag without ``metadata.yaml`` with `recover_bag` first.
+    progress : bool
+        tqdm bar over the messages.
+
+    Raises
+    ------
+    NotAnEclipsRun
+        Not a bag, or no ModalVector series with a true residual; the message
+        names what is missing and what the bag holds.
+    """
+    path = Path(path)
+    if not path.is_dir():
+        raise NotAnEclipsRun(f"{path}: not a rosbag2 bag directory")
+    recovery = None
+    if not (path / METADATA_FILENAME).is_file():
+        if not recover or not any(path.glob("*.mcap*")):
+            raise NotAnEclipsRun(f"{path}: no {METADATA_FILENAME}"
+                                 + ("" if recover else " (recovery disabled)")
+                                 + ("" if any(path.glob("*.mcap*")) else " and no .mcap file"))
+        recovery = recover_bag(path, progress=progress)
+    with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        found = sorted({f"{c.topic} [{c.msgtype}]" for c in reader.connections})
+        modal = [c for c in reader.connections if c.msgtype == MODAL_VECTOR]
+        if not modal:
+            raise NotAnEclipsRun(f"{path}: cannot analyse: no {MODAL_VECTOR} topic "
+                                 f"(the bag holds: {', '.join(found) or 'nothing'})")
+        constants = reader.typestore.types[MODAL_VECTOR]
+        raw = _collect(reader, modal, progress, path.name)
+    # rosbags' unified Reader does not expose custom_data; metadata.yaml is rosbag2's documented format.
+    info = yaml.safe_load((path / METADATA_FILENAME).read_text("utf8"))["rosbag2_bagfile_information"]
+    custom_data = dict(info.get("custom_data") or {})
+    quantities = {role: getattr(constants, const) for role, const in ROLES.items()}
+    if quantities["residual"] not in raw:
+        raise NotAnEclipsRun(f"{path}: cannot analyse: no {MODAL_VECTOR} with quantity "
+                             f"'{quantities['residual']}' (TRUE_RESIDUAL); quantities found: "
+                             f"{sorted(raw) or 'none'} on {', '.join(c.topic for c in modal)}")
+    records = {}
+    for role, quantity in quantities.items():
+        if quantity not in raw:
+            continue
+        entry = raw[quantity]
+        rows = sorted(entry["rows"], key=lambda r: r[0])
+        sizes = {r[3].size for r in rows}
+        if len(sizes) != 1:
+            raise NotAnEclipsRun(f"{path}: {entry['topic']} changes its number of modes ({sorted(sizes)})")
+        records[role] = ModalRecord(
+            topic=entry["topic"], quantity=quantity, basis_id=entry["basis_id"],
+            frame_index=np.array([r[0] for r in rows], dtype=np.int64),
+            time_s=np.array([r[1] for r in rows]), bag_time_ns=np.array([r[2] for r in rows], dtype=np.int64),
+            coefficients_m=np.stack([r[3] for r in rows]))
+    gaps = json.loads(custom_data.get(KEY_GAPS, "[]"))
+    return RunData(path=path, name=path.name, custom_data=custom_data, records=records, gaps=gaps,
+                   recovery=recovery)
+
+
+def frame_rate_hz(record: ModalRecord) -> float:
+    """Frame rate from the stamps: median of stamp step over frame-index step.
+
+    Raises
+    ------
+    NotAnEclipsRun
+        Fewer than two frames, or stamps that do not advance.
+    """
+    steps = np.diff(record.frame_index)
+    ok = steps > 0
+    if not np.any(ok):
+        raise NotAnEclipsRun(f"{record.topic}: fewer than two distinct frames")
+    period_s = np.median(np.diff(record.time_s)[ok] / steps[ok])
+    if not period_s > 0:
+        raise NotAnEclipsRun(f"{record.topic}: header stamps do not advance with frame_index")
+    return float(1.0 / period_s)
+
+
+@dataclass
+class UniformSeries:
+    """A modal series on every frame index from the first to the last."""
+
+    frame_index: np.ndarray
+    coefficients_m: np.ndarray
+    missing_frames: int
+    duplicate_frames: int
+    frames_in_gaps: int
+
+
+def uniform_series(record: ModalRecord, gaps=()) -> UniformSeries:
+    """Put a record on consecutive frame indices, for Welch and time averages.
+
+    Duplicates keep their first copy; frames inside a recorded gap (on this topic
+    or on all topics) are dropped; missing frames are filled by linear
+    interpolation per mode, and counted (the summary reports them).
+    """
+    keep = np.ones(record.frame_index.size, dtype=bool)
+    keep[1:] = np.diff(record.frame_index) > 0
+    duplicates = int((~keep).sum())
+    in_gaps = np.zeros_like(keep)
+    for gap in gaps:
+        if not gap.get("topics") or record.topic in gap["topics"]:
+            in_gaps |= (record.bag_time_ns >= gap["start_ns"]) & (record.bag_time_ns <= gap["end_ns"])
+    keep &= ~in_gaps
+    frames, values = record.frame_index[keep], record.coefficients_m[keep]
+    if frames.size < 2:
+        raise NotAnEclipsRun(f"{record.topic}: fewer than two usable frames")
+    full = np.arange(frames[0], frames[-1] + 1)
+    filled = np.column_stack([np.interp(full, frames, values[:, i]) for i in range(values.shape[1])])
+    return UniformSeries(full, filled, int(full.size - frames.size), duplicates, int(in_gaps.sum()))
+
+
+def default_nperseg(num_frames: int) -> int:
+    """Welch segment: the largest power of two with 8 half-overlapping segments, 16..num_frames."""
+    return int(min(num_frames, max(16, 2 ** int(np.floor(np.log2(max(num_frames, 2) / 4.5))))))
+
+
+def modal_psd(coefficients_m: np.ndarray, rate_hz: float, nperseg: int) -> tuple[np.ndarray, np.ndarray]:
+    """One-sided Welch PSD of each mode: ``(f_hz (F,), psd_m2_per_hz (K, F))``.
+
+    No detrending: a static residual also costs contrast, so the PSD keeps it (in
+    the lowest bins) and integrates to the mean square the rms is computed from.
+    """
+    f_hz, psd = welch(coefficients_m, fs=rate_hz, nperseg=nperseg, axis=0, detrend=False,
+                      scaling="density")
+    return f_hz, psd.T
+
+
+def predict(config: dict | None) -> np.ndarray | None:
+    """Analytic per-mode residual variance [m^2] for a run configuration, or None.
+
+    Hook for the analytic loop model (to be wired to ``eclips_rtc.optimize``):
+    returns None while no model can be built from ``config`` (the parsed
+    parameter YAML stored in the bag), and the analysis then reports the
+    measurement alone.
+    """
+    return None
+
+
+def build_contrast_model(kind: str, num_modes: int, basis_path: str | None = None
+                         ) -> tuple[ModalContrastModel, str]:
+    """The dark-hole model and a label saying what it is.
+
+    Parameters
+    ----------
+    kind : {"auto", "stand_in", "aplc", "perfect"}
+        ``aplc`` / ``perfect`` propagate the basis modes through
+        :mod:`eclips_analysis.coronagraph`; ``auto`` is ``aplc`` when a basis is
+        given, the STAND-IN of :mod:`~eclips_analysis.contrast_model` otherwise.
+    num_modes : int
+        Modes of the recorded series.
+    basis_path : path, optional
+        ``PcaBasis`` npz of the control basis (needed for ``aplc``/``perfect``).
+
+    Raises
+    ------
+    ValueError
+        A coronagraph model without a basis, or a basis with another number of modes.
+    """
+    if kind not in CORONAGRAPHS:
+        raise ValueError(f"coronagraph must be one of {CORONAGRAPHS}, got {kind!r}")
+    if kind == "auto":
+        kind = "aplc" if basis_path else "stand_in"
+    if kind == "stand_in":
+        return stand_in_model(num_modes), ("STAND-IN contrast model (contrast_model.stand_in_model: "
+                                           "one intensity per m^2 for every mode; not a prediction)")
+    if not basis_path:
+        raise ValueError(f"coronagraph '{kind}' needs the control basis (--basis PATH.npz)")
+    from eclips_disturbance.pca import PcaBasis
+
+    from .coronagraph import AplcCoronagraph, PerfectCoronagraphModel
+    basis = PcaBasis.load(basis_path)
+    if basis.modes_m.shape[0] != num_modes:
+        raise ValueError(f"basis {basis_path} has {basis.modes_m.shape[0]} modes, "
+                         f"the run's series have {num_modes}")
+    coronagraph = AplcCoronagraph() if kind == "aplc" else PerfectCoronagraphModel()
+    return coronagraph.contrast_model(basis.modes_m), (
+        f"{type(coronagraph).__name__} (eclips_analysis.coronagraph) on basis {basis.basis_id}")
+
+
+@dataclass
+class RunAnalysis:
+    """Numbers and arrays of one analysed run (see :func:`analyze_run`)."""
+
+    name: str
+    path: str
+    basis_id: str
+    rate_hz: float
+    num_modes: int
+    time_s: np.ndarray
+    residual_m: np.ndarray
+    disturbance_m: np.ndarray | None
+    reconstructed_m: np.ndarray | None
+    f_hz: np.ndarray
+    psd_residual_m2_per_hz: np.ndarray
+    psd_disturbance_m2_per_hz: np.ndarray | None
+    contrast_per_frame: np.ndarray
+    contrast_windowed: np.ndarray
+    contrast_window_s: float
+    contrast_model_label: str
+    summary: dict
+
+
+def _rms(values_m: np.ndarray) -> np.ndarray:
+    return np.sqrt(np.mean(values_m ** 2, axis=0))
+
+
+def _psd_peak_hz(f_hz: np.ndarray, psd: np.ndarray) -> float:
+    # The DC bin is left out: a static offset is not a vibration.
+    return float(f_hz[1:][np.argmax(psd[1:])]) if f_hz.size > 1 else 0.0
+
+
+def analyze_run(run: RunData, model: ModalContrastModel, model_label: str, *, rate_hz: float | None = None,
+                nperseg: int | None = None, contrast_window_s: float = 1.0) -> RunAnalysis:
+    """Residual statistics, PSDs and dark-hole intensity of one run.
+
+    Parameters
+    ----------
+    run : RunData
+    model : ModalContrastModel
+        With as many modes as the series.
+    model_label : str
+        What the model is (stated in the outputs).
+    rate_hz : float, optional
+        Frame rate; from the header stamps by default (`frame_rate_hz`).
+    nperseg : int, optional
+        Welch segment length; `default_nperseg` by default.
+    contrast_window_s : float
+        Averaging window of the contrast-vs-time curve (a short exposure).
+    """
+    residual = run.records["residual"]
+    rate_hz = frame_rate_hz(residual) if rate_hz is None else float(rate_hz)
+    res = uniform_series(residual, run.gaps)
+    num_modes = res.coefficients_m.shape[1]
+    if model.num_modes != num_modes:
+        raise ValueError(f"contrast model has {model.num_modes} modes, {run.name} has {num_modes}")
+    nperseg = default_nperseg(res.frame_index.size) if nperseg is None else min(nperseg, res.frame_index.size)
+    f_hz, psd_res = modal_psd(res.coefficients_m, rate_hz, nperseg)
+    time_s = (res.frame_index - res.frame_index[0]) / rate_hz
+    series_info = {"residual": {"topic": residual.topic, "frames": int(res.frame_index.size),
+                                "missing_frames": res.missing_frames,
+                                "duplicate_frames": res.duplicate_frames,
+                                "frames_in_gaps": res.frames_in_gaps}}
+    per_mode = {"residual_rms_m": _rms(res.coefficients_m),
+                "residual_mean_m": res.coefficients_m.mean(axis=0),
+                "residual_psd_peak_hz": [_psd_peak_hz(f_hz, p) for p in psd_res]}
+    second_moment_m2 = np.mean(res.coefficients_m ** 2, axis=0)
+    totals = {"residual_rms_m": float(np.sqrt(second_moment_m2.sum())),
+              "residual_psd_peak_hz": _psd_peak_hz(f_hz, psd_res.sum(axis=0))}
+
+    dist = psd_dist = None
+    if "disturbance" in run.records:
+        d = uniform_series(run.records["disturbance"], run.gaps)
+        series_info["disturbance"] = {"topic": run.records["disturbance"].topic,
+                                      "frames": int(d.frame_index.size), "missing_frames": d.missing_frames}
+        # Same frames as the residual, so before/after describe the same time span.
+        common = np.isin(d.frame_index, res.frame_index)
+        dist = d.coefficients_m[common]
+        if dist.shape[1] != num_modes:
+            raise NotAnEclipsRun(f"{run.name}: disturbance has {dist.shape[1]} modes, residual {num_modes}")
+        _, psd_dist = modal_psd(dist, rate_hz, min(nperseg, len(dist)))
+        per_mode["disturbance_rms_m"] = _rms(dist)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            per_mode["rejection_rms_ratio"] = per_mode["residual_rms_m"] / per_mode["disturbance_rms_m"]
+        totals["disturbance_rms_m"] = float(np.sqrt(np.mean(dist ** 2, axis=0).sum()))
+        totals["disturbance_long_exposure_intensity"] = model.mean_intensity(np.mean(dist ** 2, axis=0))
+    recon = None
+    if "reconstructed" in run.records:
+        rec = run.records["reconstructed"]
+        if rec.coefficients_m.shape[1] != num_modes:
+            raise NotAnEclipsRun(f"{run.name}: RTC estimate has {rec.coefficients_m.shape[1]} modes, "
+                                 f"residual {num_modes}")
+        series_info["reconstructed"] = {"topic": rec.topic, "frames": int(rec.frame_index.size)}
+        # The estimate of frame k against the truth of frame k.
+        frames, i_rec, i_res = np.intersect1d(rec.frame_index, res.frame_index, return_indices=True)
+        if frames.size:
+            recon = np.full_like(res.coefficients_m, np.nan)
+            recon[i_res] = rec.coefficients_m[i_rec]
+            error = rec.coefficients_m[i_rec] - res.coefficients_m[i_res]
+            per_mode["estimation_error_rms_m"] = _rms(error)
+            totals["estimation_error_rms_m"] = float(np.sqrt(np.mean(error ** 2, axis=0).sum()))
+
+    # Eq. 10 is linear in <a_i^2>: the per-frame values average to the long-exposure one.
+    contrast_per_frame = model.mean_intensity(res.coefficients_m ** 2)
+    window = np.ones(min(max(1, int(round(contrast_window_s * rate_hz))), contrast_per_frame.size))
+    # Centred moving mean; near the ends it averages over the frames there are.
+    contrast_windowed = (np.convolve(contrast_per_frame, window, mode="same")
+                         / np.convolve(np.ones_like(contrast_per_frame), window, mode="same"))
+    totals["long_exposure_intensity"] = model.mean_intensity(second_moment_m2)
+    totals["floor_intensity"] = model.floor_intensity
+
+    predicted = predict(run.config)
+    prediction = None
+    if predicted is not None:
+        predicted = np.asarray(predicted, dtype=float)
+        prediction = {"per_mode_rms_m": np.sqrt(predicted).tolist(),
+                      "total_rms_m": float(np.sqrt(predicted.sum())),
+                      "long_exposure_intensity": model.mean_intensity(predicted)}
+    basis_id = residual.basis_id
+    summary = {
+        "name": run.name, "path": str(run.path), "basis_id": basis_id, "rate_hz": rate_hz,
+        "num_modes": num_modes, "duration_s": float(res.frame_index.size / rate_hz),
+        "welch": {"nperseg": int(nperseg), "df_hz": float(rate_hz / nperseg), "scaling": "one-sided, m^2/Hz"},
+        "series": series_info, "total": totals,
+        "per_mode": {k: np.asarray(v, dtype=float).tolist() for k, v in per_mode.items()},
+        "contrast_model": model_label, "contrast_window_s": contrast_window_s,
+        "prediction": prediction, "gaps": run.gaps,
+        "recovered": None if run.recovery is None else {
+            "messages": run.recovery.message_count, "stopped_by": run.recovery.stopped_by},
+        "has_config": run.config is not None,
+    }
+    return RunAnalysis(name=run.name, path=str(run.path), basis_id=basis_id, rate_hz=rate_hz,
+                       num_modes=num_modes, time_s=time_s, residual_m=res.coefficients_m,
+                       disturbance_m=dist, reconstructed_m=recon, f_hz=f_hz,
+                       psd_residual_m2_per_hz=psd_res, psd_disturbance_m2_per_hz=psd_dist,
+                       contrast_per_frame=np.atleast_1d(contrast_per_frame),
+                       contrast_windowed=contrast_windowed, contrast_window_s=contrast_window_s,
+                       contrast_model_label=model_label, summary=summary)
+
+
+def main(argv=None) -> int:
+    """``eclips_analyze``: analyse run bags and write plots, summary.json and report.md."""
+    from .report import write_outputs
+
+    parser = argparse.ArgumentParser(prog="eclips_analyze", description=__doc__.split("\n\n")[0])
+    parser.add_argument("bags", nargs="+", help="run bag directories")
+    parser.add_argument("-o", "--output-dir", required=True, help="folder for plots, summary.json, report.md")
+    parser.add_argument("--coronagraph", choices=CORONAGRAPHS, default="auto",
+                        help="dark-hole model (auto: aplc with --basis, the stand-in without)")
+    parser.add_argument("--basis", default=None, help="PcaBasis npz of the control basis")
+    parser.add_argument("--rate-hz", type=float, default=None, help="frame rate (default: from the stamps)")
+    parser.add_argument("--nperseg", type=int, default=None, help="Welch segment length [frames]")
+    parser.add_argument("--contrast-window-s", type=float, default=1.0,
+                        help="averaging window of the contrast-vs-time curve [s]")
+    parser.add_argument("--no-recover", action="store_true",
+                        help="refuse bags without metadata.yaml instead of rebuilding them")
+    parser.add_argument("--progress", action="store_true", help="show progress bars")
+    args = parser.parse_args(argv)
+    if args.contrast_window_s <= 0 or (args.nperseg is not None and args.nperseg < 2):
+        parser.error("--contrast-window-s must be > 0 and --nperseg >= 2")
+    analyses, models = [], {}
+    try:
+        for bag in args.bags:
+            run = load_run(bag, recover=not args.no_recover, progress=args.progress)
+            num_modes = run.records["residual"].coefficients_m.shape[1]
+            if num_modes not in models:
+                models[num_modes] = build_contrast_model(args.coronagraph, num_modes, args.basis)
+            analyses.append(analyze_run(run, *models[num_modes], rate_hz=args.rate_hz,
+                                        nperseg=args.nperseg, contrast_window_s=args.contrast_window_s))
+    except (NotAnEclipsRun, ValueError, OSError) as error:
+        print(f"eclips_analyze: {error}", file=sys.stderr)
+        return 2
+    outputs = write_outputs(analyses, args.output_dir)
+    print(f"eclips_analyze: {len(analyses)} run(s) analysed; report {outputs['report']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,164 @@
+"""The analytic model fed with the emulator's own inputs.
+
+The paper's model (eclips_rtc.optimize) takes modal disturbance PSDs and a white
+modal noise PSD. To predict an emulated run, both come from what the loop really
+uses: the PSDs of the replayed series' PCA coefficients, and the noise of the
+calibrated ZWFS reconstructor (diagonal of its modal covariance at the run's
+photon count), not the ideal phase sensor.
+
+Two conventions make the prediction comparable to the emulator's ground truth:
+
+- the replayed series has no power above its own Nyquist frequency (the replay
+  is band-limited), so the PSDs are extended with zeros, not a power law;
+- the WFS node's ground truth is the residual averaged over each exposure, so the
+  predicted variance carries the WFS boxcar |H_WFS|^2 on both terms
+  (:meth:`LoopDesign.frame_averaged_variance_m2`);
+  :meth:`LoopDesign.instantaneous_variance_m2` is the paper's quantity (what the
+  long-exposure contrast sees).
+
+Both are the paper's continuous-time model: it ignores aliasing and integrates
+the noise only up to the loop's Nyquist frequency. The emulated loop is sampled,
+so :meth:`LoopDesign.sampled_loop_variance_m2` also gives the exact linear
+prediction of the frame-averaged residual of a sampled loop: the boxcar-averaged
+disturbance folded into [0, rate/2], the discrete plant of ``LoopModel`` (the DM
+command lands half-way through an exposure for 1.5 frames of delay), and white
+measurement noise. Where the two disagree, the difference is the paper model's
+continuous-time approximation, not the emulator.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.polynomial import polynomial as npoly
+from scipy.integrate import trapezoid
+from scipy.signal import periodogram
+
+from eclips_disturbance.pca import PcaBasis
+from eclips_rtc.optimize import ControllerSolution, ResidualModel, optimize_integrator, optimize_predictive
+from eclips_rtc.rtc import ControllerSet
+from eclips_rtc.transfer import LoopModel, LoopResponse, controller_polynomials, wfs_tf
+from eclips_wfs.calibration import Calibration
+from eclips_wfs.photometry import PhotonBudget
+
+
+def zwfs_noise_psd_m2_per_hz(calibration: Calibration, num_modes: int, magnitude_v: float,
+                             rate_hz: float, read_noise_e: float = 1.0,
+                             budget: PhotonBudget | None = None) -> np.ndarray:
+    """One-sided white noise PSD (K,) of the first ``num_modes`` reconstructed modes, ``2 T sigma^2``."""
+    budget = PhotonBudget() if budget is None else budget
+    period_s = 1.0 / rate_hz
+    photons = float(budget.photons_per_pixel(magnitude_v, period_s, calibration.pixels_across))
+    variance_m2 = np.diag(calibration.noise_covariance_m2(photons, read_noise_e))[:num_modes]
+    return 2.0 * period_s * variance_m2
+
+
+@dataclass
+class LoopDesign:
+    """Controllers optimised for one run, with what the model predicts for it."""
+
+    loop: LoopModel
+    model: ResidualModel
+    noise_psd_m2_per_hz: np.ndarray
+    solution: ControllerSolution
+    kind: str
+
+    def controller_set(self, basis_id: str, magnitude_v: float) -> ControllerSet:
+        return ControllerSet(self.kind, self.solution.a, self.solution.b, basis_id,
+                             self.loop.rate_hz, self.loop.delay_frames, magnitude_v)
+
+    def frame_averaged_variance_m2(self) -> np.ndarray:
+        return _variance(self, frame_averaged=True)
+
+    def instantaneous_variance_m2(self) -> np.ndarray:
+        return _variance(self, frame_averaged=False)
+
+    def sampled_loop_variance_m2(self, num_points: int = 4097) -> np.ndarray:
+        """Exact frame-averaged residual variance (K,) of the sampled linear loop."""
+        loop, model = self.loop, self.model
+        f_hz = np.linspace(0.0, loop.nyquist_hz, num_points)
+        z_inverse = np.exp(-2j * np.pi * f_hz * loop.period_s)
+        plant = npoly.polyval(z_inverse, loop.discrete_plant())
+        folded = _folded_boxcar_psd(model.f_hz, model.psd_m2_per_hz, f_hz, loop)
+        variance = np.empty(model.num_modes)
+        for k in range(model.num_modes):
+            num, den = controller_polynomials(self.solution.a[k], self.solution.b[k])
+            # H = B / (B + P A): finite at the integrator's pole (B = 0 at f = 0).
+            b_z = npoly.polyval(z_inverse, den)
+            pa_z = plant * npoly.polyval(z_inverse, num)
+            rejection, noise = b_z / (b_z + pa_z), pa_z / (b_z + pa_z)
+            if np.all(self.solution.a[k] == 0):
+                rejection, noise = np.ones_like(f_hz), np.zeros_like(f_hz)
+            variance[k] = (trapezoid(folded[k] * np.abs(rejection) ** 2, f_hz)
+                           + self.noise_psd_m2_per_hz[k] * trapezoid(np.abs(noise) ** 2, f_hz))
+        return variance
+
+
+def replayed_psd(basis: PcaBasis, nperseg: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """One-sided PSDs (K, F) of the basis coefficients of the series the telescope replays.
+
+    By default the periodogram of the whole series: its integral is exactly the
+    series' variance (Welch segments lose what lies below their resolution), and
+    the replay repeats the series periodically, as the periodogram assumes. So
+    the prediction is for this realisation, not for the ensemble it is drawn from.
+    ``nperseg`` switches to Welch averaging (smoother, for controller design on
+    other data).
+    """
+    if nperseg is not None:
+        return basis.modal_psd(nperseg)
+    return periodogram(basis.coefficients_m.T, fs=basis.rate_hz, window="boxcar", detrend="constant")
+
+
+def design_loop(basis: PcaBasis, calibration: Calibration, loop: LoopModel, magnitude_v: float,
+                kind: str, num_modes: int, read_noise_e: float = 1.0,
+                nperseg: int | None = None) -> LoopDesign:
+    """Optimise per-mode controllers of ``kind`` for the first ``num_modes`` modes."""
+    if calibration.basis_id != basis.basis_id:
+        raise ValueError(f"calibration is for basis '{calibration.basis_id}', not '{basis.basis_id}'")
+    f_hz, psd = replayed_psd(basis, nperseg)
+    model = ResidualModel(f_hz, psd[:num_modes], loop, above_nyquist="zero")
+    noise = zwfs_noise_psd_m2_per_hz(calibration, num_modes, magnitude_v, loop.rate_hz, read_noise_e)
+    integrator = optimize_integrator(model, noise)
+    if kind == "integrator":
+        solution = integrator
+    elif kind == "predictive":
+        solution = optimize_predictive(model, noise, integrator)
+    else:
+        raise ValueError(f"kind must be 'integrator' or 'predictive', got {kind!r}")
+    return LoopDesign(loop, model, noise, solution, kind)
+
+
+def _folded_boxcar_psd(f_hz, psd_m2_per_hz, f_loop_hz, loop: LoopModel) -> np.ndarray:
+    """One-sided PSD (K, F) on [0, rate/2] of the exposure-averaged disturbance sampled at the loop rate.
+
+    Sampling folds every alias onto the loop band: S(f) = sum_n S1(|f + n rate|) |H_WFS|^2.
+    """
+    folded = np.zeros((psd_m2_per_hz.shape[0], f_loop_hz.size))
+    n_max = int(np.ceil(f_hz[-1] / loop.rate_hz)) + 1
+    for n in range(-n_max, n_max + 1):
+        f_alias = np.abs(f_loop_hz + n * loop.rate_hz)
+        inside = f_alias <= f_hz[-1]
+        boxcar = np.abs(wfs_tf(f_alias[inside], loop.period_s)) ** 2
+        for k in range(psd_m2_per_hz.shape[0]):
+            folded[k, inside] += np.interp(f_alias[inside], f_hz, psd_m2_per_hz[k]) * boxcar
+    return folded
+
+
+def _variance(design: LoopDesign, frame_averaged: bool) -> np.ndarray:
+    model, solution = design.model, design.solution
+    noise_f_hz = model.f_noise_hz
+    disturbance_response = LoopResponse(model.f_hz, design.loop)
+    noise_response = LoopResponse(noise_f_hz, design.loop)
+    boxcar = np.abs(disturbance_response.wfs) ** 2 if frame_averaged else 1.0
+    boxcar_noise = np.abs(noise_response.wfs) ** 2 if frame_averaged else 1.0
+    variance = np.empty(model.num_modes)
+    for k in range(model.num_modes):
+        a, b = solution.a[k], solution.b[k]
+        if np.all(a == 0):
+            rejection, noise = np.ones_like(model.f_hz), np.zeros_like(noise_f_hz)
+        else:
+            rejection, _ = disturbance_response.tfs(a, b)
+            _, noise = noise_response.tfs(a, b)
+        variance[k] = (trapezoid(model.psd_m2_per_hz[k] * boxcar * np.abs(rejection) ** 2, model.f_hz)
+                       + design.noise_psd_m2_per_hz[k] * trapezoid(boxcar_noise * np.abs(noise) ** 2, noise_f_hz))
+    return variance

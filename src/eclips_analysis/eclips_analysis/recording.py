@@ -1,0 +1,557 @@
+"""Run recording into rosbag2 MCAP bags, and recovery of a bag whose writer was killed.
+
+ROS-free core of the recorder node: it takes already serialized CDR messages and
+writes them through rosbags as Jazzy's rosbag2 would (``metadata.yaml`` version 9,
+one ``.mcap`` with profile ``ros2``, zstd chunk compression, message definitions
+and ``offered_qos_profiles`` per channel). The run configuration (parameter YAML,
+seeds, package versions, git commit) goes into rosbag2's ``custom_data``.
+
+A killed writer leaves an MCAP without summary or ``metadata.yaml``, which
+rosbag2 and rosbags refuse. Two things make such a bag recoverable:
+
+- the pending chunk is closed and flushed to the OS every ``flush_interval_s``,
+  so a SIGKILL loses at most that much data (the page cache survives the process);
+- ``custom_data`` (which rosbags only writes at close) is also kept in the side
+  file ``run_info.json`` from the start: rosbag2 readers open only the files that
+  ``metadata.yaml`` lists, so it disturbs nobody.
+
+:func:`recover_bag` then rewrites the complete chunks as a finished bag.
+"""
+from __future__ import annotations
+
+import enum
+import json
+import os
+import shutil
+import struct
+import subprocess
+import tempfile
+import time
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+
+import yaml
+from mcap.exceptions import McapError
+from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import StreamReader
+from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
+                                QosReliability, QosTime)
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
+from rosbags.rosbag2.metadata import parse_qos
+from rosbags.rosbag2.storage_mcap import McapWriter
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from rosbags.typesys.store import Typestore
+
+from eclips_disturbance.bags import make_typestore
+
+RUN_INFO_FILENAME = "run_info.json"
+METADATA_FILENAME = "metadata.yaml"
+TRUNCATED_SUFFIX = ".truncated"
+#: custom_data keys written by the recorder (values are strings, as rosbag2 requires).
+KEY_CONFIG_YAML = "eclips.config_yaml"
+KEY_CONFIG_FILE = "eclips.config_file"
+KEY_SEEDS = "eclips.seeds"
+KEY_VERSIONS = "eclips.package_versions"
+KEY_GIT_COMMIT = "eclips.git_commit"
+KEY_RUN_NAME = "eclips.run_name"
+KEY_DECIMATION = "eclips.decimation"
+KEY_COUNTERS = "eclips.recorder_counters"
+KEY_GAPS = "eclips.gaps"
+KEY_RECOVERY = "eclips.recovery"
+#: Distributions whose versions describe a run.
+VERSIONED_DISTRIBUTIONS = ("rosbags", "mcap", "numpy", "scipy", "hcipy", "ros-jazzy-rclpy",
+                           "ros-jazzy-rmw-fastrtps-cpp", "eclips_analysis", "eclips_common",
+                           "eclips_disturbance", "eclips_wfs", "eclips_rtc", "eclips_dm")
+# rosbag2's encoding of an unset (infinite) QoS duration.
+_INFINITE = QosTime(sec=9223372036, nsec=854775807)
+
+
+class WriteResult(enum.Enum):
+    """What :meth:`RunRecorder.offer` did with a message."""
+
+    WRITTEN = "written"
+    DECIMATED = "decimated"
+    FAILED = "failed"
+
+
+@dataclass(frozen=True)
+class TopicSpec:
+    """One recorded topic.
+
+    Parameters
+    ----------
+    topic, msgtype : str
+        Topic name and ROS 2 type (``pkg/msg/Type``).
+    qos : rosbags Qos
+        QoS offered by the publishers (stored as ``offered_qos_profiles``).
+    decimation : int
+        Write one message in ``decimation`` (1: every message), counted from the first.
+    counts_frames : bool
+        The message starts with a ``std_msgs/Header`` followed by a ``uint64``
+        frame counter (every eclips_msgs loop message): jumps in it are counted
+        as lost frames (``TopicCounters.lost``).
+    """
+
+    topic: str
+    msgtype: str
+    qos: Qos
+    decimation: int = 1
+    counts_frames: bool = False
+
+    def __post_init__(self):
+        if self.decimation < 1:
+            raise ValueError(f"{self.topic}: decimation must be >= 1, got {self.decimation}")
+
+
+@dataclass
+class TopicCounters:
+    """Messages of one topic: offered, written, left out by decimation, failed to write,
+    and frames never offered (jumps of the frame counter, if the topic has one)."""
+
+    received: int = 0
+    written: int = 0
+    decimated: int = 0
+    failed: int = 0
+    lost: int = 0
+    last_frame: int = -1
+
+
+@dataclass(frozen=True)
+class Gap:
+    """A time span in which data is known to be missing or invalid (fault work)."""
+
+    start_ns: int
+    end_ns: int
+    reason: str
+    topics: tuple[str, ...] = ()
+
+
+def frame_counter(cdr: bytes | memoryview) -> int:
+    """The ``uint64`` that follows the ``std_msgs/Header`` of a serialized message.
+
+    Read in place from the CDR bytes (encapsulation header, then stamp, then the
+    frame_id string, then the counter aligned to 8): cheap enough for every message.
+    """
+    endian = "<" if cdr[1] & 1 else ">"
+    (length,) = struct.unpack_from(endian + "I", cdr, 4 + 8)
+    offset = (12 + length + 7) & ~7
+    return struct.unpack_from(endian + "Q", cdr, 4 + offset)[0]
+
+
+def qos_from_profile(profile) -> Qos:
+    """rosbags ``Qos`` of an rclpy ``QoSProfile`` (duck-typed: no ROS import here).
+
+    rclpy and rosbags number the policies as rmw does; an unset (zero) duration is
+    stored as rosbag2 stores it, as infinite.
+    """
+
+    def duration(value) -> QosTime:
+        nanoseconds = int(value.nanoseconds)
+        if nanoseconds == 0:
+            return _INFINITE
+        return QosTime(sec=nanoseconds // 10**9, nsec=nanoseconds % 10**9)
+
+    return Qos(history=QosHistory(int(profile.history.value)), depth=int(profile.depth),
+               reliability=QosReliability(int(profile.reliability.value)),
+               durability=QosDurability(int(profile.durability.value)),
+               deadline=duration(profile.deadline), lifespan=duration(profile.lifespan),
+               liveliness=QosLiveliness(int(profile.liveliness.value)),
+               liveliness_lease_duration=duration(profile.liveliness_lease_duration),
+               avoid_ros_namespace_conventions=bool(profile.avoid_ros_namespace_conventions))
+
+
+def package_versions(distributions: Iterable[str] = VERSIONED_DISTRIBUTIONS) -> dict[str, str]:
+    """Installed versions of ``distributions``; those not installed are left out."""
+    versions = {}
+    for name in distributions:
+        try:
+            versions[name] = importlib_metadata.version(name)
+        except importlib_metadata.PackageNotFoundError:
+            continue
+    return versions
+
+
+def git_commit(directory: str | Path | None = None) -> str:
+    """Commit of the source tree holding ``directory`` (this file's by default).
+
+    Returns ``""`` outside a git checkout; ``-dirty`` is appended when tracked
+    files differ from the commit, since the commit alone then does not give the code.
+    """
+    directory = Path(directory) if directory is not None else Path(__file__).resolve().parent
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=directory, capture_output=True,
+                                text=True, timeout=5, check=True).stdout.strip()
+        changes = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                                 cwd=directory, capture_output=True, text=True, timeout=5,
+                                 check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
+    return commit + ("-dirty" if changes else "")
+
+
+def config_seeds(config_yaml: str) -> dict[str, int]:
+    """``seed`` parameters of a ROS 2 parameter file, by node (``{}`` if none or unparsable)."""
+    try:
+        document = yaml.safe_load(config_yaml) or {}
+    except yaml.YAMLError:
+        return {}
+    seeds = {}
+    if isinstance(document, dict):
+        for node, section in document.items():
+            params = section.get("ros__parameters", {}) if isinstance(section, dict) else {}
+            if isinstance(params, dict) and "seed" in params:
+                seeds[str(node)] = params["seed"]
+    return seeds
+
+
+def run_configuration(config_yaml: str = "", config_file: str = "", run_name: str = "",
+                      extra: Mapping[str, str] | None = None) -> dict[str, str]:
+    """``custom_data`` describing a run: parameter YAML text, seeds, versions, git commit.
+
+    Parameters
+    ----------
+    config_yaml : str
+        Full text of the run's parameter file.
+    config_file : str
+        Where it was read from (for reference only: the text is what counts).
+    run_name : str
+    extra : mapping of str to str, optional
+        More entries, e.g. from the caller.
+    """
+    data = {KEY_CONFIG_YAML: config_yaml, KEY_CONFIG_FILE: str(config_file),
+            KEY_SEEDS: json.dumps(config_seeds(config_yaml), sort_keys=True),
+            KEY_VERSIONS: json.dumps(package_versions(), sort_keys=True),
+            KEY_GIT_COMMIT: git_commit(), KEY_RUN_NAME: run_name}
+    data.update(extra or {})
+    return data
+
+
+def eclips_typestore(msgtypes: Iterable[str]) -> Typestore:
+    """Jazzy typestore with the ``eclips_msgs`` types among ``msgtypes`` registered."""
+    names = tuple(sorted({t.rsplit("/", 1)[-1] for t in msgtypes if t.startswith("eclips_msgs/")}))
+    return make_typestore(msg_names=names) if names else get_typestore(Stores.ROS2_JAZZY)
+
+
+class RunRecorder:
+    """Write serialized messages of several topics into one rosbag2 MCAP bag.
+
+    Use as a context manager, or call :meth:`open` and :meth:`close`. A failed
+    write is counted per topic (``counters[topic].failed``) and reported by
+    :meth:`offer`'s result with the error in ``last_error``; it never raises.
+
+    Parameters
+    ----------
+    path : path
+        Bag directory to create; must not exist.
+    topics : sequence of TopicSpec
+    custom_data : mapping of str to str, optional
+        Stored in ``metadata.yaml`` (and ``run_info.json`` from the start);
+        see :func:`run_configuration`.
+    typestore : Typestore, optional
+        Knows every ``msgtype``; by default Jazzy plus ``eclips_msgs`` from the
+        installed .msg files (`eclips_disturbance.bags.make_typestore`).
+    flush_interval_s : float
+        Longest time a written message stays in memory; bounds what a SIGKILL loses.
+    compress : bool
+        zstd chunk compression (rosbag2's ``storage`` mode for MCAP).
+    """
+
+    def __init__(self, path: str | Path, topics: Sequence[TopicSpec], *,
+                 custom_data: Mapping[str, str] | None = None, typestore: Typestore | None = None,
+                 flush_interval_s: float = 1.0, compress: bool = True):
+        if not topics:
+            raise ValueError("RunRecorder needs at least one topic")
+        if len({t.topic for t in topics}) != len(topics):
+            raise ValueError("RunRecorder: a topic is listed twice")
+        if not flush_interval_s > 0:
+            raise ValueError(f"flush_interval_s must be > 0, got {flush_interval_s}")
+        self.path = Path(path)
+        self.topics = {t.topic: t for t in topics}
+        self.custom_data = dict(custom_data or {})
+        self.custom_data[KEY_DECIMATION] = json.dumps({t.topic: t.decimation for t in topics})
+        self.typestore = typestore or eclips_typestore(t.msgtype for t in topics)
+        self.flush_interval_s = float(flush_interval_s)
+        self.compress = compress
+        self.counters = {t: TopicCounters() for t in self.topics}
+        self.gaps: list[Gap] = []
+        self.last_error = ""
+        self._writer: Writer | None = None
+        self._connections = {}
+        self._next_flush_s = 0.0
+
+    # -- life cycle -------------------------------------------------------
+    def open(self) -> RunRecorder:
+        """Create the bag and its connections.
+
+        Raises
+        ------
+        FileExistsError
+            If the bag directory exists already.
+        """
+        if self.path.exists():
+            raise FileExistsError(f"bag path {self.path} exists already")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+        if self.compress:
+            # STORAGE mode is MCAP chunk compression (zstd), as rosbag2 does it.
+            writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+        writer.open()
+        for spec in self.topics.values():
+            self._connections[spec.topic] = writer.add_connection(
+                spec.topic, spec.msgtype, typestore=self.typestore, offered_qos_profiles=[spec.qos])
+        if not isinstance(writer.storage, McapWriter):
+            raise TypeError("RunRecorder relies on rosbags' McapWriter to flush chunks")
+        self._writer = writer
+        self._write_run_info()
+        # Schemas and channels sit in the first chunk: flush them at once.
+        self.flush()
+        return self
+
+    def close(self) -> None:
+        """Finish the bag: last chunk, summary, ``metadata.yaml`` with counters and gaps."""
+        if self._writer is None:
+            return
+        writer, self._writer = self._writer, None
+        for key, value in self._final_custom_data().items():
+            writer.set_custom_data(key, value)
+        writer.close()
+        self._write_run_info()
+
+    def __enter__(self) -> RunRecorder:
+        return self.open()
+
+    def __exit__(self, *exc_info) -> bool:
+        self.close()
+        return False
+
+    @property
+    def is_open(self) -> bool:
+        return self._writer is not None
+
+    # -- writing ----------------------------------------------------------
+    def offer(self, topic: str, timestamp_ns: int, data: bytes | memoryview) -> WriteResult:
+        """Count one received message and write it unless decimation leaves it out.
+
+        Parameters
+        ----------
+        topic : str
+        timestamp_ns : int
+            Bag time of the message (the receive time, as rosbag2 records).
+        data : bytes
+            The serialized CDR message.
+        """
+        counters = self.counters.get(topic)
+        if counters is None:
+            self.last_error = f"topic {topic} is not recorded by this bag"
+            return WriteResult.FAILED
+        counters.received += 1
+        if self.topics[topic].counts_frames:
+            self._count_frames(counters, data)
+        if (counters.received - 1) % self.topics[topic].decimation:
+            counters.decimated += 1
+            return WriteResult.DECIMATED
+        try:
+            if self._writer is None:
+                raise RuntimeError(f"bag {self.path} is not open")
+            self._writer.write(self._connections[topic], int(timestamp_ns), data)
+            if time.monotonic() >= self._next_flush_s:
+                self.flush()
+        except Exception as error:  # any failure (disk full, closed bag) must be counted, not raised
+            counters.failed += 1
+            self.last_error = f"{topic}: {type(error).__name__}: {error}"
+            return WriteResult.FAILED
+        counters.written += 1
+        return WriteResult.WRITTEN
+
+    @staticmethod
+    def _count_frames(counters: TopicCounters, data) -> None:
+        try:
+            frame = frame_counter(data)
+        except (struct.error, IndexError):
+            return  # too short to hold a header: the write reports it if it matters
+        if counters.last_frame >= 0 and frame > counters.last_frame + 1:
+            counters.lost += frame - counters.last_frame - 1
+        counters.last_frame = max(counters.last_frame, frame)
+
+    def flush(self) -> None:
+        """Close the pending chunk and hand it to the OS, so that a kill cannot lose it."""
+        storage = self._writer.storage
+        # rosbags closes a chunk only at 1 MiB; closing it early costs a chunk index entry.
+        if storage.chunk.bio.tell():
+            storage.close_chunk()
+        storage.bio.flush()
+        self._next_flush_s = time.monotonic() + self.flush_interval_s
+
+    def mark_gap(self, start_ns: int, end_ns: int, reason: str, topics: Sequence[str] = ()) -> Gap:
+        """Record that data between ``start_ns`` and ``end_ns`` is missing or invalid.
+
+        Stored at once in ``run_info.json`` and at close in ``custom_data``
+        (``eclips.gaps``), so the analysis can leave the span out.
+        """
+        if end_ns < start_ns:
+            raise ValueError(f"gap ends ({end_ns}) before it starts ({start_ns})")
+        unknown = set(topics) - set(self.topics)
+        if unknown:
+            raise ValueError(f"gap names topics not recorded: {sorted(unknown)}")
+        gap = Gap(int(start_ns), int(end_ns), str(reason), tuple(topics))
+        self.gaps.append(gap)
+        if self.is_open:
+            self._write_run_info()
+        return gap
+
+    # -- reporting --------------------------------------------------------
+    def counters_dict(self) -> dict[str, dict[str, int]]:
+        return {topic: asdict(c) for topic, c in self.counters.items()}
+
+    @property
+    def total_failed(self) -> int:
+        return sum(c.failed for c in self.counters.values())
+
+    @property
+    def total_lost(self) -> int:
+        return sum(c.lost for c in self.counters.values())
+
+    def _final_custom_data(self) -> dict[str, str]:
+        data = dict(self.custom_data)
+        data[KEY_COUNTERS] = json.dumps(self.counters_dict(), sort_keys=True)
+        data[KEY_GAPS] = json.dumps([asdict(g) for g in self.gaps])
+        return data
+
+    def _write_run_info(self) -> None:
+        info = {"custom_data": self._final_custom_data(), "finalized": not self.is_open}
+        tmp = self.path / (RUN_INFO_FILENAME + ".tmp")
+        tmp.write_text(json.dumps(info, indent=1), "utf8")
+        tmp.replace(self.path / RUN_INFO_FILENAME)
+
+
+# -- recovery -------------------------------------------------------------
+class RecoveryError(RuntimeError):
+    """A bag that cannot be rebuilt (no MCAP file, nothing complete in it)."""
+
+
+@dataclass
+class RecoveryReport:
+    """What :func:`recover_bag` salvaged."""
+
+    path: str
+    source_file: str
+    messages_by_topic: dict[str, int] = field(default_factory=dict)
+    bytes_read: int = 0
+    file_size: int = 0
+    stopped_by: str = ""
+
+    @property
+    def message_count(self) -> int:
+        return sum(self.messages_by_topic.values())
+
+
+def _rihs01(msgtype: str, msgdef: str) -> str:
+    """RIHS01 type hash of a definition as embedded in the bag (rosbag2 stores it in metadata)."""
+    typestore = get_typestore(Stores.EMPTY)
+    typestore.register(get_types_from_msg(msgdef, msgtype))
+    return typestore.hash_rihs01(msgtype)
+
+
+def _mcap_source(bag_dir: Path) -> Path:
+    candidates = sorted(bag_dir.glob("*.mcap")) or sorted(bag_dir.glob("*.mcap" + TRUNCATED_SUFFIX))
+    if len(candidates) != 1:
+        raise RecoveryError(f"{bag_dir}: expected one .mcap file to recover, found "
+                            f"{[c.name for c in candidates] or 'none'}")
+    return candidates[0]
+
+
+def recover_bag(path: str | Path, *, progress: bool = False) -> RecoveryReport | None:
+    """Rebuild a readable bag from the complete chunks of an MCAP whose writer died.
+
+    The records are read in file order with mcap's non-seeking ``StreamReader``
+    (it needs no summary) until the first incomplete record; schemas, channels
+    and messages are rewritten with rosbags into a new MCAP with summary, and
+    ``metadata.yaml`` is written last (its presence marks a finished bag). The
+    original file is kept beside it as ``<name>.mcap.truncated``; custom_data
+    comes from ``run_info.json`` when the recorder left one.
+
+    Parameters
+    ----------
+    path : path
+        The bag directory.
+    progress : bool
+        Show a tqdm progress bar over the bytes read.
+
+    Returns
+    -------
+    RecoveryReport or None
+        None when the bag has a ``metadata.yaml`` already (nothing to do).
+
+    Raises
+    ------
+    RecoveryError
+        No single MCAP file in the folder, or not one complete message in it.
+    """
+    from tqdm import tqdm
+
+    bag_dir = Path(path)
+    if (bag_dir / METADATA_FILENAME).is_file():
+        return None
+    if not bag_dir.is_dir():
+        raise RecoveryError(f"{bag_dir} is not a bag directory")
+    source = _mcap_source(bag_dir)
+    report = RecoveryReport(path=str(bag_dir), source_file=source.name, file_size=source.stat().st_size)
+    custom_data = {}
+    run_info = bag_dir / RUN_INFO_FILENAME
+    if run_info.is_file():
+        custom_data = json.loads(run_info.read_text("utf8")).get("custom_data", {})
+
+    staging = Path(tempfile.mkdtemp(prefix=f".{bag_dir.name}.recover.", dir=bag_dir.parent))
+    try:
+        new_bag = staging / bag_dir.name
+        writer = Writer(new_bag, version=9, storage_plugin=StoragePlugin.MCAP)
+        writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+        writer.open()
+        schemas, connections, topics = {}, {}, {}
+        with source.open("rb") as stream, tqdm(total=report.file_size, unit="B", unit_scale=True,
+                                                 disable=not progress, desc="recover") as bar:
+            reader = StreamReader(stream, skip_magic=False)
+            try:
+                for record in reader.records:
+                    if isinstance(record, Schema):
+                        schemas[record.id] = record
+                    elif isinstance(record, Channel):
+                        schema = schemas[record.schema_id]
+                        msgtype, msgdef = schema.name, schema.data.decode("utf8")
+                        connections[record.id] = writer.add_connection(
+                            record.topic, msgtype, msgdef=msgdef, rihs01=_rihs01(msgtype, msgdef),
+                            serialization_format=record.message_encoding,
+                            offered_qos_profiles=parse_qos(
+                                record.metadata.get("offered_qos_profiles", "")))
+                        topics[record.id] = record.topic
+                    elif isinstance(record, Message):
+                        writer.write(connections[record.channel_id], record.log_time, record.data)
+                        name = topics[record.channel_id]
+                        report.messages_by_topic[name] = report.messages_by_topic.get(name, 0) + 1
+                    position = stream.tell()
+                    bar.update(position - report.bytes_read)
+                    report.bytes_read = position
+            # A truncated record ends the stream in one of these ways, depending on where the cut falls.
+            except (McapError, struct.error, EOFError, ValueError, KeyError, OSError) as error:
+                report.stopped_by = f"{type(error).__name__}: {error}"
+        if not report.message_count:
+            writer.abort()
+            raise RecoveryError(f"{source}: no complete message to recover ({report.stopped_by})")
+        custom_data[KEY_RECOVERY] = json.dumps({
+            "source_file": source.name + ("" if source.name.endswith(TRUNCATED_SUFFIX)
+                                          else TRUNCATED_SUFFIX),
+            "bytes_read": report.bytes_read, "file_size": report.file_size,
+            "stopped_by": report.stopped_by, "messages_by_topic": report.messages_by_topic})
+        for key, value in custom_data.items():
+            writer.set_custom_data(key, str(value))
+        writer.close()
+        if not source.name.endswith(TRUNCATED_SUFFIX):
+            source = source.replace(source.with_name(source.name + TRUNCATED_SUFFIX))
+        os.replace(new_bag / f"{new_bag.name}.mcap", bag_dir / f"{bag_dir.name}.mcap")
+        os.replace(new_bag / METADATA_FILENAME, bag_dir / METADATA_FILENAME)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return report

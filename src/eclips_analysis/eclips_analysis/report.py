@@ -1,0 +1,237 @@
+"""Outputs of the offline analysis: PNG plots, ``summary.json`` and ``report.md``.
+
+Layout of the output folder::
+
+    summary.json            every run's numbers (SI units, see the key names)
+    report.md               one section per run, linking the plots
+    comparison_psd.png      total residual PSD of every run (two runs or more)
+    <run>/psd.png           Welch PSDs before/after correction, total and per mode
+    <run>/residual.png      residual (and RTC estimate) vs time, per mode and total
+    <run>/contrast.png      dark-hole mean normalized intensity vs time
+    <run>/series.npz        the arrays behind the plots
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only: no display on the loop machines
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+PM_PER_M = 1e12
+_MAX_MODES_PLOTTED = 6
+
+
+def _json_safe(value):
+    """NaN/inf (e.g. a rejection ratio of a mode without disturbance) become null."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, np.generic):
+        return _json_safe(value.item())
+    return value
+
+
+def _modes_plotted(analysis) -> list[int]:
+    """The modes with the largest residual rms (all of them when few)."""
+    rms = np.sqrt(np.mean(analysis.residual_m ** 2, axis=0))
+    return sorted(np.argsort(rms)[::-1][:_MAX_MODES_PLOTTED].tolist())
+
+
+def plot_psd(analysis, path: Path) -> None:
+    f = analysis.f_hz[1:]  # log axes: the DC bin is left out
+    fig, (ax_total, ax_modes) = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+    if analysis.psd_disturbance_m2_per_hz is not None:
+        ax_total.loglog(f, analysis.psd_disturbance_m2_per_hz.sum(axis=0)[1:] * PM_PER_M ** 2,
+                        label="before correction (disturbance)", color="0.5")
+    ax_total.loglog(f, analysis.psd_residual_m2_per_hz.sum(axis=0)[1:] * PM_PER_M ** 2,
+                    label="after correction (true residual)", color="C3")
+    ax_total.set(title=f"{analysis.name}: total over {analysis.num_modes} modes",
+                 xlabel="frequency [Hz]", ylabel="PSD [pm$^2$/Hz]")
+    ax_total.legend()
+    for i in _modes_plotted(analysis):
+        line, = ax_modes.loglog(f, analysis.psd_residual_m2_per_hz[i, 1:] * PM_PER_M ** 2, label=f"mode {i}")
+        if analysis.psd_disturbance_m2_per_hz is not None:
+            ax_modes.loglog(f, analysis.psd_disturbance_m2_per_hz[i, 1:] * PM_PER_M ** 2, ls=":",
+                            color=line.get_color())
+    ax_modes.set(title="per mode (solid: after, dotted: before)", xlabel="frequency [Hz]")
+    ax_modes.legend(fontsize="small")
+    _clip_dynamic_range(ax_total)
+    for ax in (ax_total, ax_modes):
+        ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _clip_dynamic_range(ax, decades: float = 10.0) -> None:
+    """Show at most ``decades`` below the highest curve: a numerical floor is no information."""
+    top = max((np.nanmax(line.get_ydata()) for line in ax.get_lines()), default=0.0)
+    if top > 0:
+        ax.set_ylim(top * 10.0 ** -decades, top * 3)
+
+
+def plot_residual(analysis, path: Path) -> None:
+    fig, (ax_modes, ax_total) = plt.subplots(2, 1, figsize=(11, 6.5), sharex=True)
+    for i in _modes_plotted(analysis):
+        line, = ax_modes.plot(analysis.time_s, analysis.residual_m[:, i] * PM_PER_M, lw=0.8, label=f"mode {i}")
+        if analysis.reconstructed_m is not None:
+            ax_modes.plot(analysis.time_s, analysis.reconstructed_m[:, i] * PM_PER_M, lw=0.5, ls=":",
+                          color=line.get_color())
+    ax_modes.set(ylabel="coefficient [pm rms]",
+                 title=f"{analysis.name}: true residual (solid)"
+                       + (", RTC estimate (dotted)" if analysis.reconstructed_m is not None else ""))
+    ax_modes.legend(fontsize="small", ncol=3)
+    ax_total.plot(analysis.time_s, np.sqrt((analysis.residual_m ** 2).sum(axis=1)) * PM_PER_M, lw=0.8,
+                  color="C3", label="true residual")
+    if analysis.disturbance_m is not None and len(analysis.disturbance_m) == len(analysis.time_s):
+        ax_total.plot(analysis.time_s, np.sqrt((analysis.disturbance_m ** 2).sum(axis=1)) * PM_PER_M,
+                      lw=0.8, color="0.5", label="disturbance")
+    ax_total.set(xlabel="time [s]", ylabel="wavefront [pm rms]", title="total over the modes")
+    ax_total.legend()
+    for ax in (ax_modes, ax_total):
+        ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_contrast(analysis, path: Path) -> None:
+    total = analysis.summary["total"]
+    fig, ax = plt.subplots(figsize=(11, 4))
+    ax.semilogy(analysis.time_s, analysis.contrast_per_frame, lw=0.5, color="0.7", label="per frame")
+    ax.semilogy(analysis.time_s, analysis.contrast_windowed, lw=1.2, color="C0",
+                label=f"{analysis.contrast_window_s:g} s mean")
+    ax.axhline(total["long_exposure_intensity"], color="C3",
+               label=f"long exposure {total['long_exposure_intensity']:.3g}")
+    ax.axhline(total["floor_intensity"], color="k", ls="--", lw=0.8,
+               label=f"no aberration {total['floor_intensity']:.3g}")
+    prediction = analysis.summary.get("prediction")
+    if prediction:
+        ax.axhline(prediction["long_exposure_intensity"], color="C2", ls="-.",
+                   label=f"predicted {prediction['long_exposure_intensity']:.3g}")
+    ax.set(xlabel="time [s]", ylabel="mean dark-hole normalized intensity",
+           title=f"{analysis.name}: {analysis.contrast_model_label}")
+    ax.title.set_fontsize("small")
+    ax.legend(fontsize="small")
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_comparison(analyses, path: Path) -> None:
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for a in analyses:
+        ax.loglog(a.f_hz[1:], a.psd_residual_m2_per_hz.sum(axis=0)[1:] * PM_PER_M ** 2,
+                  label=f"{a.name} ({a.summary['total']['residual_rms_m'] * PM_PER_M:.3g} pm rms)")
+    ax.set(xlabel="frequency [Hz]", ylabel="PSD [pm$^2$/Hz]", title="total true residual")
+    _clip_dynamic_range(ax)
+    ax.legend(fontsize="small")
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _run_section(analysis, files: dict) -> str:
+    s = analysis.summary
+    t = s["total"]
+    pm = PM_PER_M
+    lines = [f"## {analysis.name}", "",
+             f"Bag `{s['path']}`, basis `{s['basis_id'] or '-'}`, {s['num_modes']} modes, "
+             f"{s['rate_hz']:.6g} Hz, {s['duration_s']:.3g} s "
+             f"(Welch segments of {s['welch']['nperseg']} frames, {s['welch']['df_hz']:.3g} Hz bins).", ""]
+    if s["recovered"]:
+        lines += [f"**Recovered bag** (writer killed): {s['recovered']['messages']} messages salvaged "
+                  f"from the complete chunks ({s['recovered']['stopped_by']}).", ""]
+    info = s["series"]["residual"]
+    if info["missing_frames"] or info["duplicate_frames"] or info["frames_in_gaps"]:
+        lines += [f"**Data quality**: {info['missing_frames']} missing residual frames (interpolated), "
+                  f"{info['duplicate_frames']} duplicates, {info['frames_in_gaps']} in marked gaps.", ""]
+    if not s["has_config"]:
+        lines += ["The bag holds no run configuration.", ""]
+    lines += ["| quantity | value |", "|---|---|",
+              f"| true residual, total | {t['residual_rms_m'] * pm:.4g} pm rms |"]
+    if "disturbance_rms_m" in t:
+        lines.append(f"| disturbance (before correction), total | {t['disturbance_rms_m'] * pm:.4g} pm rms |")
+    if "estimation_error_rms_m" in t:
+        lines.append(f"| RTC estimate minus truth, total | {t['estimation_error_rms_m'] * pm:.4g} pm rms |")
+    lines.append(f"| long-exposure dark-hole intensity | {t['long_exposure_intensity']:.4g} |")
+    if "disturbance_long_exposure_intensity" in t:
+        lines.append(f"| same without correction | {t['disturbance_long_exposure_intensity']:.4g} |")
+    lines.append(f"| no-aberration floor | {t['floor_intensity']:.4g} |")
+    if s["prediction"]:
+        lines.append(f"| predicted residual, total | {s['prediction']['total_rms_m'] * pm:.4g} pm rms |")
+        lines.append(f"| predicted long-exposure intensity | {s['prediction']['long_exposure_intensity']:.4g} |")
+    else:
+        lines.append("| analytic prediction | not available for this configuration |")
+    lines += ["", f"Contrast model: {s['contrast_model']}.", ""]
+    pm_rows = s["per_mode"]
+    header = ["mode", "residual [pm rms]"] + (["disturbance [pm rms]"] if "disturbance_rms_m" in pm_rows else []) \
+        + (["estimate error [pm rms]"] if "estimation_error_rms_m" in pm_rows else []) + ["PSD peak [Hz]"]
+    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for i in range(s["num_modes"]):
+        row = [str(i), f"{pm_rows['residual_rms_m'][i] * pm:.4g}"]
+        if "disturbance_rms_m" in pm_rows:
+            row.append(f"{pm_rows['disturbance_rms_m'][i] * pm:.4g}")
+        if "estimation_error_rms_m" in pm_rows:
+            row.append(f"{pm_rows['estimation_error_rms_m'][i] * pm:.4g}")
+        row.append(f"{pm_rows['residual_psd_peak_hz'][i]:.4g}")
+        lines.append("| " + " | ".join(row) + " |")
+    lines += ["", f"![PSD]({files['psd']})", "", f"![residual]({files['residual']})", "",
+              f"![contrast]({files['contrast']})", ""]
+    if s["gaps"]:
+        lines += [f"Marked gaps: {len(s['gaps'])}: " + "; ".join(g["reason"] for g in s["gaps"]), ""]
+    return "\n".join(lines)
+
+
+def write_outputs(analyses, output_dir) -> dict:
+    """Write every plot, ``summary.json`` and ``report.md`` for the analysed runs.
+
+    Returns
+    -------
+    dict
+        ``{"summary": path, "report": path, "runs": {name: {plot: path}}}``.
+    """
+    out = Path(output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    names = [a.name for a in analyses]
+    # Two bags of the same name (from different folders) get distinct sub-folders.
+    folders = [name if names.count(name) == 1 else f"{name}_{i}" for i, name in enumerate(names)]
+    runs, sections = {}, []
+    for analysis, folder in zip(analyses, folders):
+        (out / folder).mkdir(exist_ok=True)
+        files = {kind: f"{folder}/{kind}.png" for kind in ("psd", "residual", "contrast")}
+        plot_psd(analysis, out / files["psd"])
+        plot_residual(analysis, out / files["residual"])
+        plot_contrast(analysis, out / files["contrast"])
+        arrays = {"time_s": analysis.time_s, "residual_m": analysis.residual_m, "f_hz": analysis.f_hz,
+                  "psd_residual_m2_per_hz": analysis.psd_residual_m2_per_hz,
+                  "contrast_per_frame": analysis.contrast_per_frame}
+        if analysis.psd_disturbance_m2_per_hz is not None:
+            arrays["psd_disturbance_m2_per_hz"] = analysis.psd_disturbance_m2_per_hz
+        np.savez_compressed(out / folder / "series.npz", **arrays)
+        files["series"] = f"{folder}/series.npz"
+        runs[folder] = files
+        sections.append(_run_section(analysis, files))
+    report = ["# ECLIPS run analysis", ""]
+    if len(analyses) > 1:
+        plot_comparison(analyses, out / "comparison_psd.png")
+        report += ["![comparison](comparison_psd.png)", ""]
+        lines = ["| run | residual [pm rms] | long-exposure intensity |", "|---|---|---|"]
+        lines += [f"| {f} | {a.summary['total']['residual_rms_m'] * PM_PER_M:.4g} | "
+                  f"{a.summary['total']['long_exposure_intensity']:.4g} |" for a, f in zip(analyses, folders)]
+        report += lines + [""]
+    report += sections
+    summary = {"runs": [dict(a.summary, output_folder=f, files=runs[f]) for a, f in zip(analyses, folders)]}
+    (out / "summary.json").write_text(json.dumps(_json_safe(summary), indent=1, allow_nan=False))
+    (out / "report.md").write_text("\n".join(report))
+    return {"summary": out / "summary.json", "report": out / "report.md", "runs": runs}

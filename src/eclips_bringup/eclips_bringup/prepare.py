@@ -1,0 +1,125 @@
+"""Everything a closed-loop run needs before its nodes start, from a few choices.
+
+A :class:`RunSpec` names the sample, star magnitude, loop rate, controller and WFS
+sampling. :func:`prepare_run` makes sure the inputs exist (the sample's bag and
+PCA basis, the WFS calibration, cached by content), optimises the controllers
+with the analytic model fed with the same inputs (eclips_analysis.emulator_model),
+and writes into the run folder the ROS 2 parameter file of every node
+(``params.yaml``), the controllers (``controllers.npz``) and the model's
+prediction for the run (``prediction.json``).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import yaml
+
+from eclips_analysis.emulator_model import design_loop
+from eclips_disturbance import bags
+from eclips_disturbance.cli import write_sample_bag
+from eclips_rtc.calibrate import calibrate_basis
+from eclips_rtc.transfer import LoopModel
+from eclips_wfs.calibration import Calibration
+
+from .nodes import default_params_file
+
+TIMINGS = ("lockstep", "realtime")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """The choices that define one closed-loop run (defaults: the README's main job)."""
+
+    sample: str = "B"
+    magnitude_v: float = 0.0
+    rate_hz: float = 1000.0
+    controller: str = "integrator"
+    pixels_across: int = 64
+    num_modes: int = 10
+    delay_frames: float = 1.5
+    duration_s: float = 10.0
+    timing: str = "lockstep"
+    seed: int = 1
+    large_topic_decimation: int = 10
+    series_duration_s: float = 20.0
+    grid_size_px: int = 128
+    record: bool = True
+
+    def __post_init__(self):
+        if self.timing not in TIMINGS:
+            raise ValueError(f"timing must be one of {TIMINGS}, got {self.timing!r}")
+        if not self.duration_s > 0:
+            raise ValueError(f"duration_s must be > 0, got {self.duration_s}")
+
+    @property
+    def num_frames(self) -> int:
+        return int(round(self.duration_s * self.rate_hz))
+
+    def name(self) -> str:
+        return (f"{self.sample.lower()}_{self.controller}_{self.rate_hz:g}hz_mv{self.magnitude_v:+g}_"
+                f"{self.pixels_across}px_{self.timing}")
+
+
+def calibration_for(basis_file: Path, pixels_across: int, cache_dir: Path) -> Path:
+    """The calibration of every mode of a basis at one WFS sampling, computed once and cached."""
+    basis = bags.load_basis(basis_file.parent)
+    path = cache_dir / f"calibration_{basis.basis_id}_{pixels_across}px_{_file_tag(basis_file)}.npz"
+    if not path.exists():
+        cache_dir.mkdir(parents=True, exist_ok=True)
+        calibrate_basis(basis, pixels_across).save(path)
+    return path
+
+
+def _file_tag(path: Path) -> str:
+    stat = path.stat()
+    return f"{stat.st_size:x}{int(stat.st_mtime):x}"
+
+
+def _update(params: dict, node: str, **values) -> None:
+    params.setdefault(node, {}).setdefault("ros__parameters", {}).update(values)
+
+
+def prepare_run(spec: RunSpec, run_dir: Path, bags_dir: Path = Path("bags"),
+                cache_dir: Path = Path("runs/cache"), template: Path | None = None) -> Path:
+    """Write the run folder for ``spec`` and return its parameter file.
+
+    ``template`` is the parameter file completed with the run's choices (default
+    the installed ``config/loop.yaml``).
+    """
+    run_dir, bags_dir, cache_dir = Path(run_dir).resolve(), Path(bags_dir).resolve(), Path(cache_dir).resolve()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if (spec.series_duration_s, spec.grid_size_px) != (20.0, 128):
+        bags_dir = bags_dir / f"{spec.grid_size_px}px_{spec.series_duration_s:g}s"
+    bag = write_sample_bag(bags_dir, spec.sample, duration_s=spec.series_duration_s,
+                           grid_size_px=spec.grid_size_px)
+    basis_file = bag / bags.BASIS_FILENAME
+    basis = bags.load_basis(bag)
+    calibration_file = calibration_for(basis_file, spec.pixels_across, cache_dir)
+    loop = LoopModel(spec.rate_hz, spec.delay_frames)
+    design = design_loop(basis, Calibration.load(calibration_file), loop, spec.magnitude_v,
+                         spec.controller, spec.num_modes)
+    controller_file = design.controller_set(basis.basis_id, spec.magnitude_v).save(run_dir / "controllers.npz")
+    (run_dir / "prediction.json").write_text(json.dumps({
+        "spec": asdict(spec),
+        "basis_id": basis.basis_id,
+        "a": design.solution.a.tolist(), "b": design.solution.b.tolist(),
+        "open_loop_variance_m2": design.solution.open_loop_var_m2.tolist(),
+        "frame_averaged_residual_variance_m2": design.frame_averaged_variance_m2().tolist(),
+        "instantaneous_residual_variance_m2": design.instantaneous_variance_m2().tolist(),
+        "sampled_loop_residual_variance_m2": design.sampled_loop_variance_m2().tolist(),
+        "noise_psd_m2_per_hz": design.noise_psd_m2_per_hz.tolist(),
+    }, indent=2))
+    params = yaml.safe_load(Path(template or default_params_file()).read_text())
+    _update(params, "/**", rate_hz=float(spec.rate_hz), timing=spec.timing, delay_frames=float(spec.delay_frames),
+            grid_size_px=int(spec.grid_size_px), num_modes=int(spec.num_modes), basis_file=str(basis_file),
+            pixels_across=int(spec.pixels_across))
+    _update(params, "telescope", source="bag", bag_path=str(bag), max_frames=spec.num_frames,
+            min_subscribers=2 if spec.record else 1)
+    _update(params, "wfs", magnitude_v=float(spec.magnitude_v), seed=int(spec.seed))
+    _update(params, "rtc", calibration_file=str(calibration_file), controller_file=str(controller_file))
+    _update(params, "recorder", output_dir=str(run_dir), large_topic_decimation=int(spec.large_topic_decimation))
+    params_file = run_dir / "params.yaml"
+    params_file.write_text(yaml.safe_dump(params, sort_keys=False))
+    return params_file

@@ -1,0 +1,118 @@
+"""What the WFS sees in one exposure: telescope OPD minus the time-averaged DM.
+
+The DM may change shape during an exposure (with 1.5 frames of delay it always
+does, half way through). The residual of an exposure is the telescope OPD
+averaged over the exposure (the telescope node's boxcar) minus the DM OPD
+averaged over the same window, each DM state weighted by the time it was held.
+The ZWFS image is then formed from that mean residual: at the picometre
+residuals of this loop the sensor is linear to 1e-4, so the image of the mean
+equals the mean image to that order.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .detector import ZwfsDetector
+
+
+class DmHistory:
+    """DM OPD states and the time each was applied.
+
+    Parameters
+    ----------
+    initial_opd_m : ndarray (n, n)
+        Shape held before the first applied command (a flat DM: zeros).
+    """
+
+    def __init__(self, initial_opd_m: np.ndarray):
+        self._times_s = [-math.inf]
+        self._states = [np.asarray(initial_opd_m, dtype=float)]
+
+    def add(self, applied_time_s: float, opd_m: np.ndarray) -> None:
+        """Record that the DM took the shape ``opd_m`` at ``applied_time_s``.
+
+        Raises
+        ------
+        ValueError
+            If the time is earlier than the last state's or the shape differs.
+        """
+        if applied_time_s < self._times_s[-1]:
+            raise ValueError(f"DM state applied at {applied_time_s} s arrived after one applied "
+                             f"at {self._times_s[-1]} s (out of order)")
+        if opd_m.shape != self._states[0].shape:
+            raise ValueError(f"DM OPD shape {opd_m.shape} differs from {self._states[0].shape}")
+        self._times_s.append(applied_time_s)
+        self._states.append(opd_m)
+
+    def mean_opd_m(self, start_s: float, end_s: float) -> np.ndarray:
+        """Time-weighted mean DM OPD over ``[start_s, end_s)``."""
+        if not end_s > start_s:
+            raise ValueError(f"window [{start_s}, {end_s}) is empty")
+        times = self._times_s + [math.inf]
+        mean = np.zeros_like(self._states[0])
+        for i, state in enumerate(self._states):
+            held_s = min(times[i + 1], end_s) - max(times[i], start_s)
+            if held_s > 0:
+                mean += (held_s / (end_s - start_s)) * state
+        return mean
+
+    def discard_before(self, time_s: float) -> None:
+        """Forget states replaced before ``time_s`` (keeps the one held at ``time_s``)."""
+        keep = max(0, np.searchsorted(self._times_s, time_s, side="right") - 1)
+        del self._times_s[:keep], self._states[:keep]
+
+    def __len__(self) -> int:
+        return len(self._states)
+
+
+def last_command_affecting(frame_index: int, delay_frames: float) -> int:
+    """Index of the last WFS frame whose command lands inside exposure ``frame_index``.
+
+    Frame k exposes over [k, k + 1) T; the command answering frame j is applied
+    at (j + 1 + delay_frames) T. It matters to exposure k when that is before
+    (k + 1) T, i.e. j < k - delay_frames. Returns -1 when none does.
+    """
+    return max(math.ceil(frame_index - delay_frames - 1e-9) - 1, -1)
+
+
+@dataclass
+class WfsFrameResult:
+    image_e: np.ndarray
+    residual_opd_m: np.ndarray
+
+
+@dataclass
+class ExposureModel:
+    """Residual formation and detection for each exposure.
+
+    Parameters
+    ----------
+    detector : ZwfsDetector
+    magnitude_v : float
+    exposure_s : float
+    seed : int
+        Frame k's photon and read noise come from ``default_rng([seed, k])``: a
+        frame's noise does not depend on what was computed before it, so runs are
+        reproducible whatever the order frames are processed in.
+    """
+
+    detector: ZwfsDetector
+    magnitude_v: float
+    exposure_s: float
+    seed: int = 0
+    dm: DmHistory = field(init=False)
+
+    def __post_init__(self):
+        n = self.detector.model.grid_size_px
+        self.dm = DmHistory(np.zeros((n, n)))
+
+    def expose(self, frame_index: int, telescope_opd_m: np.ndarray,
+               start_s: float, end_s: float) -> WfsFrameResult:
+        """Image of frame ``frame_index`` whose mean telescope OPD over [start_s, end_s) is given."""
+        residual_opd_m = telescope_opd_m - self.dm.mean_opd_m(start_s, end_s)
+        rng = np.random.default_rng([self.seed, frame_index])
+        image_e = self.detector.image_e(residual_opd_m, self.magnitude_v, self.exposure_s, rng)
+        return WfsFrameResult(image_e=image_e, residual_opd_m=residual_opd_m)

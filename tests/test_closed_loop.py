@@ -1,0 +1,93 @@
+"""The emulated loop agrees with the analytic model, is reproducible, and refuses bad set-ups.
+
+The runs use sample B regenerated on a 64 px pupil with a 32 px WFS (to keep the
+suite fast), 20 s long for the 100 Hz loop and 10 s for the 1 kHz loop (2000 and
+10000 frames: with 4 s at 1 kHz the chance correlation between the noise-driven
+and the disturbance-driven residuals of a low-gain mode moved single-mode
+variances by 20-30 %), and cover exactly one period of the replayed series after a
+1 s warm-up, so the measured variances and the model's periodogram describe the
+same disturbance realisation.
+"""
+import json
+
+import numpy as np
+import pytest
+
+from eclips_bringup.prepare import RunSpec, prepare_run
+from eclips_common.params import ParameterError
+
+from loop_probe import run_in_process
+
+WARMUP_S = 1.0
+
+
+def series_s(rate_hz):
+    return 10.0 if rate_hz >= 1000 else 20.0
+
+
+def spec_for(rate_hz, controller, magnitude_v, **kw):
+    return RunSpec(sample="B", magnitude_v=magnitude_v, rate_hz=rate_hz, controller=controller,
+                   pixels_across=32, grid_size_px=64, series_duration_s=series_s(rate_hz),
+                   duration_s=series_s(rate_hz) + WARMUP_S, **kw)
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+    return tmp_path_factory.mktemp("closed_loop")
+
+
+def measured_and_predicted(spec, workdir, ros_context):
+    params_file = prepare_run(spec, workdir / spec.name(), bags_dir=workdir / "bags", cache_dir=workdir / "cache")
+    nodes, probe = run_in_process(ros_context, params_file, spec.num_frames)
+    for node in nodes:
+        assert (node.frames_rejected, node.frames_lost) == (0, 0), node.get_name()
+    _, residual = probe.arrays()
+    assert len(residual) == spec.num_frames
+    period = int(round(spec.series_duration_s * spec.rate_hz))
+    measured = residual[-period:, :spec.num_modes].var(axis=0)
+    prediction = json.loads((params_file.parent / "prediction.json").read_text())
+    return measured, prediction
+
+
+# (rate, controller, magnitude): the loop helps a lot / near break-even / does not help.
+CASES = [(1000.0, "integrator", -2.0), (1000.0, "integrator", 4.0), (1000.0, "integrator", 9.0),
+         (100.0, "predictive", 2.0), (100.0, "predictive", 7.0), (100.0, "predictive", 11.0)]
+
+
+@pytest.mark.parametrize("rate_hz, controller, magnitude_v", CASES)
+def test_lockstep_residuals_agree_with_the_analytic_model(rate_hz, controller, magnitude_v, workdir, ros_context):
+    """Against the exact sampled-loop prediction; the paper's continuous model is printed beside it."""
+    measured, prediction = measured_and_predicted(spec_for(rate_hz, controller, magnitude_v), workdir, ros_context)
+    controlled = np.any(np.array(prediction["a"]) != 0, axis=1)
+    sampled = np.array(prediction["sampled_loop_residual_variance_m2"])
+    paper = np.array(prediction["frame_averaged_residual_variance_m2"])
+    print(f"\n{controller} {rate_hz:g} Hz M_V={magnitude_v:g} controlled={controlled.astype(int)}"
+          f"\n  measured/sampled-loop model {(measured / sampled).round(3)} total {measured.sum() / sampled.sum():.3f}"
+          f"\n  measured/paper model        {(measured / paper).round(3)} total {measured.sum() / paper.sum():.3f}")
+    ratio = measured / sampled
+    assert np.all(np.abs(ratio[controlled] - 1) < 0.15), f"per-mode measured/predicted {ratio.round(3)}"
+    assert abs(measured.sum() / sampled.sum() - 1) < 0.10
+
+
+def test_same_seed_gives_bit_identical_residuals(workdir, ros_context):
+    spec = spec_for(100.0, "integrator", 5.0, seed=11)
+    runs = []
+    for _ in range(2):
+        params_file = prepare_run(spec, workdir / "repeat", bags_dir=workdir / "bags", cache_dir=workdir / "cache")
+        _, probe = run_in_process(ros_context, params_file, 150)
+        runs.append(probe.arrays()[1][:150])
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_unstable_controller_is_refused_at_start_up(workdir, ros_context):
+    spec = spec_for(100.0, "integrator", 5.0)
+    params_file = prepare_run(spec, workdir / "unstable", bags_dir=workdir / "bags", cache_dir=workdir / "cache")
+    with pytest.raises(ParameterError, match="integrator_gain.*unstable"):
+        run_in_process(ros_context, params_file, 1, overrides={"rtc": {"controller_file": "", "integrator_gain": 1.2}})
+
+
+def test_calibration_for_another_sampling_is_refused_by_name(workdir, ros_context):
+    spec = spec_for(100.0, "integrator", 5.0)
+    params_file = prepare_run(spec, workdir / "mismatch", bags_dir=workdir / "bags", cache_dir=workdir / "cache")
+    with pytest.raises(ParameterError, match="pixels_across"):
+        run_in_process(ros_context, params_file, 1, overrides={"rtc": {"pixels_across": 64}})

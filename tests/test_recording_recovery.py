@@ -1,0 +1,115 @@
+"""A SIGKILLed recorder leaves a bag that recover_bag turns into a readable one."""
+import json
+import os
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+import yaml
+from rclpy.node import Node
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
+
+from eclips_analysis.recording import (KEY_CONFIG_YAML, KEY_RECOVERY, RecoveryError, RunRecorder,
+                                       TopicSpec, qos_from_profile, recover_bag)
+from eclips_bringup.nodes import executable_path
+from eclips_common.isolation import isolated_environment
+from eclips_common.msgconv import to_float64_field
+from eclips_common.qos import LOOP_QOS, TOPIC_RECONSTRUCTED, TOPIC_TRUE_RESIDUAL
+from eclips_msgs.msg import ModalVector
+
+MODAL = "eclips_msgs/msg/ModalVector"
+
+
+def read_frames(path, topic):
+    with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        conns = [c for c in reader.connections if c.topic == topic]
+        return [reader.deserialize(raw, c.msgtype).frame_index
+                for c, _, raw in reader.messages(connections=conns)]
+
+
+def test_sigkilled_recorder_process_is_recovered(ros_context, tmp_path):
+    config = tmp_path / "loop.yaml"
+    config.write_text("wfs:\n  ros__parameters:\n    seed: 7\n")
+    command = [executable_path("eclips_analysis", "recorder_node"), "--ros-args",
+               "-p", f"output_dir:={tmp_path}", "-p", "run_name:=killed",
+               "-p", f"config_file:={config}", "-p", "flush_interval_s:=0.2"]
+    env = isolated_environment(int(os.environ["ROS_DOMAIN_ID"]))
+    process = subprocess.Popen(command, env=env, start_new_session=True)
+    bag = tmp_path / "killed"
+    try:
+        node = Node("publisher", context=ros_context)
+        pubs = [node.create_publisher(ModalVector, t, LOOP_QOS) for t in (TOPIC_TRUE_RESIDUAL, TOPIC_RECONSTRUCTED)]
+        deadline = time.monotonic() + 30
+        while not all(p.get_subscription_count() for p in pubs):
+            assert process.poll() is None, "recorder exited"
+            assert time.monotonic() < deadline, "recorder never subscribed"
+            time.sleep(0.05)
+        # The reader side matches a moment after the writer side: samples sent before are lost.
+        time.sleep(0.5)
+        num_frames = 300
+        for k in range(num_frames):
+            for pub in pubs:
+                pub.publish(ModalVector(frame_index=k, coefficients_m=to_float64_field(np.ones(4) * k)))
+            time.sleep(0.004)
+        # Longer than flush_interval_s: everything published is on disk.
+        time.sleep(0.8)
+        process.send_signal(signal.SIGKILL)
+        process.wait(10)
+        node.destroy_node()
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+
+    assert not (bag / "metadata.yaml").exists()
+    with pytest.raises(Exception):
+        read_frames(bag, TOPIC_TRUE_RESIDUAL)
+    report = recover_bag(bag)
+    assert report.messages_by_topic[TOPIC_TRUE_RESIDUAL] == num_frames
+    assert read_frames(bag, TOPIC_TRUE_RESIDUAL) == list(range(num_frames))
+    assert read_frames(bag, TOPIC_RECONSTRUCTED) == list(range(num_frames))
+    info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert info["custom_data"][KEY_CONFIG_YAML] == config.read_text()
+    assert json.loads(info["custom_data"][KEY_RECOVERY])["source_file"] == "killed.mcap.truncated"
+    assert (bag / "killed.mcap.truncated").is_file()
+    assert recover_bag(bag) is None          # a finished bag is left alone
+
+
+def test_recovery_keeps_exactly_the_complete_chunks(tmp_path):
+    spec = TopicSpec(TOPIC_TRUE_RESIDUAL, MODAL, qos_from_profile(LOOP_QOS))
+    recorder = RunRecorder(tmp_path / "cut", [spec], custom_data={"k": "v"}).open()
+    typestore = recorder.typestore
+    msg_type = typestore.types[MODAL]
+    header = typestore.types["std_msgs/msg/Header"]
+    stamp = typestore.types["builtin_interfaces/msg/Time"]
+    sizes = []
+    for k in range(2000):
+        msg = msg_type(header=header(stamp=stamp(sec=0, nanosec=0), frame_id=""), frame_index=k,
+                       basis_id="b", quantity="q", coefficients_m=np.full(8, float(k)))
+        recorder.offer(TOPIC_TRUE_RESIDUAL, k * 1000, typestore.serialize_cdr(msg, MODAL))
+        if k % 500 == 499:
+            recorder.flush()
+            sizes.append((recorder.path / "cut.mcap").stat().st_size)
+    # Simulate the kill: the writer vanishes, the file is cut inside the fourth chunk
+    # (its compressed data come first, then 8 kB of message index).
+    recorder._writer.storage.bio.close()
+    mcap = tmp_path / "cut" / "cut.mcap"
+    with open(mcap, "r+b") as stream:
+        stream.truncate(sizes[2] + 100)
+    report = recover_bag(tmp_path / "cut")
+    assert report.message_count == 1500 and report.stopped_by
+    assert read_frames(tmp_path / "cut", TOPIC_TRUE_RESIDUAL) == list(range(1500))
+    info = yaml.safe_load((tmp_path / "cut" / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert info["custom_data"]["k"] == "v" and info["message_count"] == 1500
+
+
+def test_recovery_refuses_a_folder_without_a_message(tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(RecoveryError, match="expected one .mcap"):
+        recover_bag(tmp_path / "empty")
+    (tmp_path / "empty" / "empty.mcap").write_bytes(b"\x89MCAP0\r\n")
+    with pytest.raises(RecoveryError, match="no complete message"):
+        recover_bag(tmp_path / "empty")
