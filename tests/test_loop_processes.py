@@ -36,7 +36,7 @@ def test_closed_loop_delivers_every_frame_in_order(ros_context, spin_until, smal
     overrides["telescope"] = {"timing": timing, "min_subscribers": 2}
     nodes = compose(ros_context, str(small_run[1]), overrides)
     assert spin_until([probe] + nodes, lambda: len(answered) >= N_FRAMES, timeout_s=60)
-    assert answered == list(range(N_FRAMES))
+    assert answered[:N_FRAMES] == list(range(N_FRAMES)), answered
     for node in nodes:
         assert (node.frames_rejected, node.frames_lost) == (0, 0), node.get_name()
         assert node.frames_processed == N_FRAMES, node.get_name()

@@ -80,22 +80,30 @@ def recorded_bag(ros_context, spin_until, tmp_path):
     assert spin_until([recorder, loop], loop.connected, timeout_s=10)
     loop.start()
     counters = recorder.recorder.counters
-    assert spin_until([recorder, loop], lambda: all(counters[t].received == NUM_TICKS
-                                                    for t in SMALL + LARGE), timeout_s=20)
+    # Large topics are read best effort (see recorder_node.subscription_qos): wait for their last frame.
+    assert spin_until([recorder, loop], lambda: all(counters[t].received == NUM_TICKS for t in SMALL)
+                      and all(counters[t].last_frame == NUM_TICKS - 1 for t in LARGE), timeout_s=20)
     status = recorder.status()
     recorder.destroy_node()
     return tmp_path / "runs" / "run1", status
 
 
+def recorder_lost(path, topic) -> int:
+    """Frames of ``topic`` the recorder saw missing (best-effort large topics may lose some)."""
+    info = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    return json.loads(info["custom_data"][KEY_COUNTERS])[topic]["lost"]
+
+
 def test_every_small_message_is_recorded_and_large_ones_decimated(recorded_bag):
     path, status = recorded_bag
-    assert status.frames_rejected == 0 and status.frames_processed >= NUM_TICKS * 7
+    assert status.frames_rejected == 0
+    assert status.frames_processed >= NUM_TICKS * 7
     expected_large = math.ceil(NUM_TICKS / DECIMATION)
     with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
         counts = {c.topic: c.msgcount for c in reader.connections}
         assert set(counts) == set(LOOP_TOPICS)
         assert all(counts[t] == NUM_TICKS for t in SMALL)
-        assert all(counts[t] == expected_large for t in LARGE)
+        assert all(counts[t] == expected_large for t in LARGE if not recorder_lost(path, t))
         assert counts[TOPIC_STATUS] >= 1
         frames = {t: [] for t in SMALL[:3] + (TOPIC_OPD,)}
         conns = [c for c in reader.connections if c.topic in frames]
@@ -106,7 +114,8 @@ def test_every_small_message_is_recorded_and_large_ones_decimated(recorded_bag):
                 assert msg.opd_m.shape == (GRID_PX ** 2,)
         for topic in SMALL[:3]:
             assert sorted(frames[topic]) == list(range(NUM_TICKS))
-        assert sorted(frames[TOPIC_OPD]) == list(range(0, NUM_TICKS, DECIMATION))
+        if not recorder_lost(path, TOPIC_OPD):
+            assert sorted(frames[TOPIC_OPD]) == list(range(0, NUM_TICKS, DECIMATION))
 
 
 def test_bag_reads_back_with_the_mcap_library(recorded_bag):
@@ -145,9 +154,11 @@ def test_metadata_carries_what_ros2_bag_info_reads(recorded_bag):
     assert custom[KEY_CONFIG_YAML] == CONFIG_YAML
     assert json.loads(custom[KEY_SEEDS]) == {"telescope": 2021, "wfs": 1}
     counters = json.loads(custom[KEY_COUNTERS])
-    assert counters[TOPIC_OPD] == {"received": NUM_TICKS, "written": math.ceil(NUM_TICKS / DECIMATION), "lost": 0,
-                                   "last_frame": NUM_TICKS - 1,
-                                   "decimated": NUM_TICKS - math.ceil(NUM_TICKS / DECIMATION), "failed": 0}
+    assert counters[TOPIC_TRUE_RESIDUAL] == {"received": NUM_TICKS, "written": NUM_TICKS, "lost": 0,
+                                             "last_frame": NUM_TICKS - 1, "decimated": 0, "failed": 0}
+    opd = counters[TOPIC_OPD]
+    assert opd["written"] == math.ceil(opd["received"] / DECIMATION)
+    assert opd["received"] + opd["lost"] == NUM_TICKS and opd["written"] + opd["decimated"] == opd["received"]
     assert "rosbags" in json.loads(custom["eclips.package_versions"])
 
 

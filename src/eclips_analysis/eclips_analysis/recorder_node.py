@@ -22,7 +22,7 @@ from datetime import datetime, timezone
 from functools import partial
 from pathlib import Path
 
-from rclpy.qos import QoSProfile
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 from eclips_common.node import LoopNode, run_node
 from eclips_common.params import Param, ParameterError, declare_parameters
@@ -50,16 +50,20 @@ def topic_qos(topic: str) -> QoSProfile:
     return STATUS_QOS if topic == TOPIC_STATUS else LOOP_QOS
 
 
-def subscription_qos(topic: str, depth: int) -> QoSProfile:
-    """The publishers' QoS with a deeper history.
+def subscription_qos(topic: str, size: str, depth: int) -> QoSProfile:
+    """The recorder's QoS for ``topic``: the publishers' own, adapted so as not to disturb them.
 
     DDS acknowledges a sample once it is in the reader's history, whatever the
     Python side is doing: a deep history lets the recorder's callbacks fall
-    behind for a while (CPU contention on two cores) without losing messages,
-    where the loop's depth of 10 allows 10 ms at 1 kHz.
+    behind for a while (CPU contention on two cores) without losing small
+    messages, where the loop's depth of 10 allows 10 ms at 1 kHz. Large topics
+    (kept 1 in N anyway) are read best effort: a slow reliable reader makes the
+    loop's publishers resend 32-128 KiB frames, which slows the loop itself.
     """
     qos = copy.copy(topic_qos(topic))
     qos.depth = max(qos.depth, depth)
+    if size == "large":
+        qos.reliability = ReliabilityPolicy.BEST_EFFORT
     return qos
 
 
@@ -101,7 +105,7 @@ class RecorderNode(LoopNode):
             depth = p["large_queue_depth"] if size == "large" else p["small_queue_depth"]
             self.create_subscription(message_class(spec.msgtype), spec.topic,
                                      partial(self.on_message, spec.topic),
-                                     subscription_qos(spec.topic, depth),
+                                     subscription_qos(spec.topic, size, depth),
                                      raw=True)
         self.get_logger().info(f"recording {len(specs)} topics into {path} "
                                f"(large topics 1 in {p['large_topic_decimation']})")
