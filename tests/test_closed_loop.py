@@ -28,7 +28,7 @@ def series_s(rate_hz):
 def spec_for(rate_hz, controller, magnitude_v, **kw):
     return RunSpec(sample="B", magnitude_v=magnitude_v, rate_hz=rate_hz, controller=controller,
                    pixels_across=32, grid_size_px=64, series_duration_s=series_s(rate_hz),
-                   duration_s=series_s(rate_hz) + WARMUP_S, **kw)
+                   duration_s=series_s(rate_hz) + WARMUP_S, record=False, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -91,3 +91,39 @@ def test_calibration_for_another_sampling_is_refused_by_name(workdir, ros_contex
     params_file = prepare_run(spec, workdir / "mismatch", bags_dir=workdir / "bags", cache_dir=workdir / "cache")
     with pytest.raises(ParameterError, match="pixels_across"):
         run_in_process(ros_context, params_file, 1, overrides={"rtc": {"pixels_across": 64}})
+
+
+def test_measured_rejection_matches_the_analytic_transfer_function(workdir, ros_context):
+    """Broadband (white) modal disturbance, integrator gain 0.3, 1.5 frames delay, 100 Hz."""
+    import dataclasses
+
+    from scipy.signal import csd, welch
+
+    from eclips_disturbance.bags import write_opd_bag
+    from eclips_disturbance.pca import pca
+    from eclips_disturbance.synthetic import generate_sample
+    from eclips_rtc.transfer import LoopModel, rejection_tf
+
+    rate_hz, duration_s = 100.0, 60.0
+    template = generate_sample("B", duration_s=duration_s, rate_hz=rate_hz, grid_size_px=64)
+    rng = np.random.default_rng(5)
+    # Distinct amplitudes keep the PCA basis the synthesis modes (no degenerate rotation).
+    amplitudes_m = 10e-12 * np.linspace(1.0, 0.3, template.num_modes)
+    white = dataclasses.replace(template, coefficients_m=rng.normal(size=template.coefficients_m.shape) * amplitudes_m)
+    bag = workdir / "white_bag"
+    if not bag.exists():
+        write_opd_bag(bag, white, basis=pca(white, basis_id="white_pca"))
+    spec = RunSpec(bag_path=str(bag), rate_hz=rate_hz, magnitude_v=-10.0, pixels_across=32, grid_size_px=64,
+                   duration_s=duration_s, controller="integrator", record=False)
+    params_file = prepare_run(spec, workdir / "rejection", bags_dir=workdir / "bags", cache_dir=workdir / "cache")
+    _, probe = run_in_process(ros_context, params_file, spec.num_frames,
+                              overrides={"rtc": {"controller_file": "", "integrator_gain": 0.3}})
+    disturbance, residual = (x[int(rate_hz):, :spec.num_modes] for x in probe.arrays())
+    f_hz, s_dd = welch(disturbance.T, fs=rate_hz, nperseg=512)
+    _, s_rd = csd(disturbance.T, residual.T, fs=rate_hz, nperseg=512)
+    measured = np.mean(np.abs(s_rd / s_dd) ** 2, axis=0)
+    band = (f_hz >= 0.5) & (f_hz <= 0.4 * rate_hz)
+    analytic = np.abs(rejection_tf(f_hz[band], LoopModel(rate_hz, 1.5), [0.3], [1.0])) ** 2
+    ratio = measured[band] / analytic
+    print(f"\nmeasured/analytic |H|^2 over 0.5-40 Hz: min {ratio.min():.3f} max {ratio.max():.3f}")
+    assert np.all(np.abs(ratio - 1) < 0.10), ratio.round(3)

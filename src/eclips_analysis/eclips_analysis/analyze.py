@@ -232,12 +232,37 @@ def modal_psd(coefficients_m: np.ndarray, rate_hz: float, nperseg: int) -> tuple
 def predict(config: dict | None) -> np.ndarray | None:
     """Analytic per-mode residual variance [m^2] for a run configuration, or None.
 
-    Hook for the analytic loop model (to be wired to ``eclips_rtc.optimize``):
-    returns None while no model can be built from ``config`` (the parsed
-    parameter YAML stored in the bag), and the analysis then reports the
-    measurement alone.
+    The run's own inputs (basis, WFS calibration, controllers, magnitude) go
+    through :func:`eclips_analysis.emulator_model.predict_run`. Returns None when
+    ``config`` (the parsed parameter YAML stored in the bag) does not name them
+    or they are gone, and the analysis then reports the measurement alone.
     """
-    return None
+    from eclips_disturbance.pca import PcaBasis
+    from eclips_rtc.rtc import ControllerSet
+    from eclips_wfs.calibration import Calibration
+
+    from .emulator_model import predict_run
+    try:
+        common = config["/**"]["ros__parameters"]
+        rtc = config["rtc"]["ros__parameters"]
+        wfs = config["wfs"]["ros__parameters"]
+        paths = [Path(common["basis_file"]), Path(rtc["calibration_file"]), Path(rtc["controller_file"])]
+        magnitude_v, read_noise_e = float(wfs["magnitude_v"]), float(wfs.get("read_noise_e", 1.0))
+    except (KeyError, TypeError, ValueError):
+        return None
+    if not all(p.is_file() for p in paths):
+        return None
+    return predict_run(PcaBasis.load(paths[0]), Calibration.load(paths[1]), ControllerSet.load(paths[2]),
+                       magnitude_v, read_noise_e)
+
+
+def basis_file_of(config: dict | None) -> str | None:
+    """The control basis the run's parameter YAML names, if it is still there."""
+    try:
+        path = Path(config["/**"]["ros__parameters"]["basis_file"])
+    except (KeyError, TypeError):
+        return None
+    return str(path) if path.is_file() else None
 
 
 def build_contrast_model(kind: str, num_modes: int, basis_path: str | None = None
@@ -430,7 +455,8 @@ def main(argv=None) -> int:
     parser.add_argument("-o", "--output-dir", required=True, help="folder for plots, summary.json, report.md")
     parser.add_argument("--coronagraph", choices=CORONAGRAPHS, default="auto",
                         help="dark-hole model (auto: aplc with --basis, the stand-in without)")
-    parser.add_argument("--basis", default=None, help="PcaBasis npz of the control basis")
+    parser.add_argument("--basis", default=None,
+                        help="PcaBasis npz of the control basis (default: the one the run's configuration names)")
     parser.add_argument("--rate-hz", type=float, default=None, help="frame rate (default: from the stamps)")
     parser.add_argument("--nperseg", type=int, default=None, help="Welch segment length [frames]")
     parser.add_argument("--contrast-window-s", type=float, default=1.0,
@@ -446,9 +472,10 @@ def main(argv=None) -> int:
         for bag in args.bags:
             run = load_run(bag, recover=not args.no_recover, progress=args.progress)
             num_modes = run.records["residual"].coefficients_m.shape[1]
-            if num_modes not in models:
-                models[num_modes] = build_contrast_model(args.coronagraph, num_modes, args.basis)
-            analyses.append(analyze_run(run, *models[num_modes], rate_hz=args.rate_hz,
+            basis = args.basis or basis_file_of(run.config)
+            if (num_modes, basis) not in models:
+                models[num_modes, basis] = build_contrast_model(args.coronagraph, num_modes, basis)
+            analyses.append(analyze_run(run, *models[num_modes, basis], rate_hz=args.rate_hz,
                                         nperseg=args.nperseg, contrast_window_s=args.contrast_window_s))
     except (NotAnEclipsRun, ValueError, OSError) as error:
         print(f"eclips_analyze: {error}", file=sys.stderr)

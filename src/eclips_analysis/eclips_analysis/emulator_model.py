@@ -162,3 +162,24 @@ def _variance(design: LoopDesign, frame_averaged: bool) -> np.ndarray:
         variance[k] = (trapezoid(model.psd_m2_per_hz[k] * boxcar * np.abs(rejection) ** 2, model.f_hz)
                        + design.noise_psd_m2_per_hz[k] * trapezoid(boxcar_noise * np.abs(noise) ** 2, noise_f_hz))
     return variance
+
+
+def predict_run(basis: PcaBasis, calibration: Calibration, controllers: ControllerSet, magnitude_v: float,
+                read_noise_e: float = 1.0) -> np.ndarray:
+    """Frame-averaged residual variance (Kb,) of every basis mode for a run's own controllers.
+
+    Modes beyond the controlled ones stay in open loop. The sampled-loop model is
+    used: it is the exact linear prediction of what the WFS node's ground truth
+    measures (see the module notes for the paper's continuous model beside it).
+    """
+    loop = LoopModel(controllers.rate_hz, controllers.delay_frames)
+    f_hz, psd = replayed_psd(basis)
+    model = ResidualModel(f_hz, psd, loop, above_nyquist="zero")
+    num_modes = min(basis.num_modes, calibration.num_modes)
+    noise = np.zeros(basis.num_modes)
+    noise[:num_modes] = zwfs_noise_psd_m2_per_hz(calibration, num_modes, magnitude_v, loop.rate_hz, read_noise_e)
+    a = np.zeros((basis.num_modes, controllers.a.shape[1]))
+    b = np.zeros((basis.num_modes, controllers.b.shape[1]))
+    a[:controllers.num_modes], b[:controllers.num_modes] = controllers.a, controllers.b
+    solution = ControllerSolution(a, b, np.full(basis.num_modes, np.nan), model.open_loop_var_m2.copy())
+    return LoopDesign(loop, model, noise, solution, controllers.kind).sampled_loop_variance_m2()

@@ -2,7 +2,7 @@
 
 Sample B of the synthetic LUVOIR-A series (9.9 pm rms), integrator on the first
 10 PCA modes with gains optimised by the analytic model, 1 kHz, 64 px Zernike
-WFS, M_V = 0 (a bright star: the paper's regime where the integrator helps), 10 s
+WFS, M_V = 0 (a bright star: the regime where the integrator helps), 5 s
 of loop time in lockstep (simulated time, deterministic), every node in its own
 process. The analysis then reads the run's bag and writes its report.
 """

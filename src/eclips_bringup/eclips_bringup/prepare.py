@@ -30,7 +30,10 @@ TIMINGS = ("lockstep", "realtime")
 
 @dataclass(frozen=True)
 class RunSpec:
-    """The choices that define one closed-loop run (defaults: the README's main job)."""
+    """The choices that define one closed-loop run (defaults: the README's main job).
+
+    ``bag_path`` replays a bag of one's own (with its basis) instead of the sample.
+    """
 
     sample: str = "B"
     magnitude_v: float = 0.0
@@ -39,13 +42,14 @@ class RunSpec:
     pixels_across: int = 64
     num_modes: int = 10
     delay_frames: float = 1.5
-    duration_s: float = 10.0
+    duration_s: float = 5.0
     timing: str = "lockstep"
     seed: int = 1
     large_topic_decimation: int = 10
     series_duration_s: float = 20.0
     grid_size_px: int = 128
     record: bool = True
+    bag_path: str = ""
 
     def __post_init__(self):
         if self.timing not in TIMINGS:
@@ -90,12 +94,17 @@ def prepare_run(spec: RunSpec, run_dir: Path, bags_dir: Path = Path("bags"),
     """
     run_dir, bags_dir, cache_dir = Path(run_dir).resolve(), Path(bags_dir).resolve(), Path(cache_dir).resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
-    if (spec.series_duration_s, spec.grid_size_px) != (20.0, 128):
-        bags_dir = bags_dir / f"{spec.grid_size_px}px_{spec.series_duration_s:g}s"
-    bag = write_sample_bag(bags_dir, spec.sample, duration_s=spec.series_duration_s,
-                           grid_size_px=spec.grid_size_px)
+    if spec.bag_path:
+        bag = Path(spec.bag_path).resolve()
+    else:
+        if (spec.series_duration_s, spec.grid_size_px) != (20.0, 128):
+            bags_dir = bags_dir / f"{spec.grid_size_px}px_{spec.series_duration_s:g}s"
+        bag = write_sample_bag(bags_dir, spec.sample, duration_s=spec.series_duration_s,
+                               grid_size_px=spec.grid_size_px)
     basis_file = bag / bags.BASIS_FILENAME
     basis = bags.load_basis(bag)
+    if basis is None:
+        raise ValueError(f"bag {bag} has no basis ({bags.BASIS_FILENAME}): the loop needs its control modes")
     calibration_file = calibration_for(basis_file, spec.pixels_across, cache_dir)
     loop = LoopModel(spec.rate_hz, spec.delay_frames)
     design = design_loop(basis, Calibration.load(calibration_file), loop, spec.magnitude_v,
@@ -119,7 +128,8 @@ def prepare_run(spec: RunSpec, run_dir: Path, bags_dir: Path = Path("bags"),
             min_subscribers=2 if spec.record else 1)
     _update(params, "wfs", magnitude_v=float(spec.magnitude_v), seed=int(spec.seed))
     _update(params, "rtc", calibration_file=str(calibration_file), controller_file=str(controller_file))
-    _update(params, "recorder", output_dir=str(run_dir), large_topic_decimation=int(spec.large_topic_decimation))
     params_file = run_dir / "params.yaml"
+    _update(params, "recorder", output_dir=str(run_dir), run_name="bag", config_file=str(params_file),
+            large_topic_decimation=int(spec.large_topic_decimation))
     params_file.write_text(yaml.safe_dump(params, sort_keys=False))
     return params_file

@@ -1,0 +1,198 @@
+"""Recorder CPU share and MB/s at 1 kHz, beside a bare rosbags Writer on the same bytes.
+
+Run: ``./eclips exec python benchmarks/bench_recorder.py [--duration-s 10] [--rate-hz 1000]``.
+
+This process publishes, at ``rate_hz``, the four small loop topics (three
+ModalVector of ``num_modes`` values, one DmCommand) and the three large ones
+(OpdFrame, WfsFrame, DmSurface of 64x64 float64 = 32 KiB); the recorder node
+runs as its own process (as the supervisor starts it) with
+``large_topic_decimation``. Figures:
+
+- recorder: CPU time of its process over the publishing window / wall time
+  (share of one core), bag bytes / wall time, and whether every small message
+  arrived;
+- baseline: a bare rosbags ``Writer`` (same MCAP + zstd settings) writing the
+  same serialized bytes with the same decimation, as fast as it can: its CPU
+  time for the same data expressed as a share of the same wall time.
+
+The difference is what DDS delivery and the rclpy callbacks cost.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import rclpy
+import yaml
+from rclpy.node import Node
+from rclpy.serialization import serialize_message
+
+from eclips_analysis.recorder_node import topic_qos
+from eclips_analysis.recording import KEY_COUNTERS, TopicSpec, eclips_typestore, qos_from_profile
+from eclips_bringup.nodes import executable_path
+from eclips_common.isolation import allocate_domain_id, isolated_environment
+from eclips_common.msgconv import to_float64_field
+from eclips_common.qos import (LOOP_QOS, LOOP_TOPICS, TOPIC_COMMAND, TOPIC_DM_SURFACE, TOPIC_OPD,
+                               TOPIC_RECONSTRUCTED, TOPIC_TRUE_DISTURBANCE, TOPIC_TRUE_RESIDUAL,
+                               TOPIC_WFS_IMAGE)
+from eclips_msgs.msg import DmCommand, DmSurface, ModalVector, OpdFrame, WfsFrame
+
+GRID_PX = 64
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process (from /proc, in clock ticks)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def image_pool(size: int = 257) -> list:
+    """Distinct random frames: zstd would shrink one repeated frame to nothing."""
+    rng = np.random.default_rng(1)
+    return [to_float64_field(rng.normal(size=(GRID_PX, GRID_PX))) for _ in range(size)]
+
+
+def make_messages(k: int, num_modes: int, images: list) -> dict:
+    """Frame k of every topic; the three large topics never share a frame."""
+    n = len(images)
+    coefficients = to_float64_field(np.full(num_modes, 1e-12 * k))
+    return {
+        TOPIC_TRUE_RESIDUAL: ModalVector(frame_index=k, basis_id="bench", coefficients_m=coefficients),
+        TOPIC_TRUE_DISTURBANCE: ModalVector(frame_index=k, basis_id="bench", coefficients_m=coefficients),
+        TOPIC_RECONSTRUCTED: ModalVector(frame_index=k, basis_id="bench", coefficients_m=coefficients),
+        TOPIC_COMMAND: DmCommand(frame_index=k, answers_frame_index=k, values_m=coefficients),
+        TOPIC_OPD: OpdFrame(frame_index=k, grid_size_px=GRID_PX, opd_m=images[k % n]),
+        TOPIC_WFS_IMAGE: WfsFrame(frame_index=k, grid_size_px=GRID_PX, image_e=images[(k + n // 3) % n]),
+        TOPIC_DM_SURFACE: DmSurface(answers_frame_index=k, grid_size_px=GRID_PX,
+                                    opd_m=images[(k + 2 * n // 3) % n]),
+    }
+
+
+def run_recorder(args, workdir: Path) -> dict:
+    domain_id = allocate_domain_id()
+    os.environ.update(isolated_environment(domain_id))
+    command = [executable_path("eclips_analysis", "recorder_node"), "--ros-args",
+               "-p", f"output_dir:={workdir}", "-p", "run_name:=bench",
+               "-p", f"large_topic_decimation:={args.decimation}",
+               "-p", f"small_queue_depth:={args.small_queue_depth}"]
+    recorder = subprocess.Popen(command, env=isolated_environment(domain_id), start_new_session=True)
+    rclpy.init()
+    node = Node("bench_publisher")
+    pubs = {t: node.create_publisher(cls, t, LOOP_QOS) for t, cls in (
+        (TOPIC_TRUE_RESIDUAL, ModalVector), (TOPIC_TRUE_DISTURBANCE, ModalVector),
+        (TOPIC_RECONSTRUCTED, ModalVector), (TOPIC_COMMAND, DmCommand), (TOPIC_OPD, OpdFrame),
+        (TOPIC_WFS_IMAGE, WfsFrame), (TOPIC_DM_SURFACE, DmSurface))}
+    try:
+        deadline = time.monotonic() + 30
+        while not all(p.get_subscription_count() for p in pubs.values()):
+            if time.monotonic() > deadline or recorder.poll() is not None:
+                raise RuntimeError("the recorder did not subscribe")
+            time.sleep(0.05)
+        time.sleep(0.5)  # the reader side matches a moment after the writer side
+        images = image_pool()
+        num_frames = int(args.duration_s * args.rate_hz)
+        period_s = 1.0 / args.rate_hz
+        late = 0
+        cpu0, wall0 = cpu_seconds(recorder.pid), time.monotonic()
+        for k in range(num_frames):
+            # Sleep to the next tick (never spin: two cores).
+            delay_s = wall0 + k * period_s - time.monotonic()
+            if delay_s > 0:
+                time.sleep(delay_s)
+            elif delay_s < -period_s:
+                late += 1
+            for topic, msg in make_messages(k, args.num_modes, images).items():
+                pubs[topic].publish(msg)
+        wall_s = time.monotonic() - wall0
+        time.sleep(0.5)  # let the recorder drain its queues
+        cpu_s = cpu_seconds(recorder.pid) - cpu0
+    finally:
+        recorder.send_signal(signal.SIGINT)
+        try:
+            recorder.wait(30)
+        except subprocess.TimeoutExpired:
+            recorder.kill()
+            raise
+        node.destroy_node()
+        rclpy.shutdown()
+    info = yaml.safe_load((workdir / "bench" / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    counts = {t["topic_metadata"]["name"]: t["message_count"] for t in info["topics_with_message_count"]}
+    counters = json.loads(info["custom_data"][KEY_COUNTERS])
+    return {"wall_s": wall_s, "cpu_s": cpu_s, "num_frames": num_frames, "late_ticks": late,
+            "bytes": (workdir / "bench" / "bench.mcap").stat().st_size, "counts": counts,
+            "lost": sum(c["lost"] for c in counters.values()),
+            "exit": recorder.returncode}
+
+
+def run_baseline(args, workdir: Path, wall_s: float) -> dict:
+    """The same serialized messages, same decimation, into a bare rosbags Writer."""
+    images = image_pool()
+    num_frames = int(args.duration_s * args.rate_hz)
+    specs = [TopicSpec(t, ty, qos_from_profile(topic_qos(t))) for t, (ty, _) in LOOP_TOPICS.items()]
+    # Serialisation is the publisher's work in the recorder run too: keep it out of the timing.
+    frames = [{t: serialize_message(m) for t, m in make_messages(k, args.num_modes, images).items()}
+              for k in range(min(num_frames, 1000))]
+    typestore = eclips_typestore(s.msgtype for s in specs)
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
+    writer = Writer(workdir / "baseline_raw", version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    with writer:
+        conns = {s.topic: writer.add_connection(s.topic, s.msgtype, typestore=typestore,
+                                                offered_qos_profiles=[s.qos]) for s in specs}
+        for k in range(num_frames):
+            t_ns = k * 1_000_000
+            for topic, data in frames[k % len(frames)].items():
+                if LOOP_TOPICS[topic][1] == "large" and k % args.decimation:
+                    continue
+                writer.write(conns[topic], t_ns, data)
+    cpu_s, elapsed_s = time.process_time() - cpu0, time.perf_counter() - wall0
+    size = (workdir / "baseline_raw" / "baseline_raw.mcap").stat().st_size
+    return {"cpu_s": cpu_s, "elapsed_s": elapsed_s, "bytes": size, "share": cpu_s / wall_s}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--duration-s", type=float, default=10.0)
+    parser.add_argument("--rate-hz", type=float, default=1000.0)
+    parser.add_argument("--decimation", type=int, default=10, help="large_topic_decimation")
+    parser.add_argument("--num-modes", type=int, default=50)
+    parser.add_argument("--small-queue-depth", type=int, default=1000, help="recorder small_queue_depth")
+    args = parser.parse_args(argv)
+    workdir = Path(tempfile.mkdtemp(prefix="bench_recorder_"))
+    try:
+        rec = run_recorder(args, workdir)
+        base = run_baseline(args, workdir, rec["wall_s"])
+    finally:
+        shutil.rmtree(workdir, ignore_errors=True)
+    n = rec["num_frames"]
+    small = [TOPIC_TRUE_RESIDUAL, TOPIC_TRUE_DISTURBANCE, TOPIC_RECONSTRUCTED, TOPIC_COMMAND]
+    received = {t: rec["counts"][t] for t in small}
+    expected_large = -(-n // args.decimation)
+    print(f"bench_recorder: {n} frames at {args.rate_hz:g} Hz over {rec['wall_s']:.2f} s "
+          f"({rec['late_ticks']} late publisher ticks); 4 small topics ({args.num_modes} modes), "
+          f"3 large {GRID_PX}x{GRID_PX} float64 topics decimated 1/{args.decimation}, "
+          f"small_queue_depth {args.small_queue_depth}")
+    print(f"  recorder node : CPU {100 * rec['cpu_s'] / rec['wall_s']:5.1f} % of one core, "
+          f"{rec['bytes'] / rec['wall_s'] / 1e6:6.2f} MB/s into the bag, "
+          f"{sum(rec['counts'].values()) / rec['wall_s']:7.0f} msg/s written, exit {rec['exit']}")
+    print(f"  small topics  : {received} of {n} each "
+          f"({'all recorded' if all(v == n for v in received.values()) else 'MESSAGES MISSING'}); "
+          f"large {[rec['counts'][t] for t in (TOPIC_OPD, TOPIC_WFS_IMAGE, TOPIC_DM_SURFACE)]} "
+          f"of {expected_large} expected; {rec['lost']} frames seen lost by the recorder")
+    print(f"  raw baseline  : bare rosbags Writer, same bytes: CPU {100 * base['share']:5.1f} % of one core "
+          f"for the same data ({base['cpu_s']:.2f} s CPU), max {base['bytes'] / base['elapsed_s'] / 1e6:6.1f} MB/s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
