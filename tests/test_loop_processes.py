@@ -96,3 +96,28 @@ def test_loop_processes_start_and_stop_cleanly(small_run, stop):
     if stop == "finished":
         dm_line = next(line for line in output.splitlines() if line.startswith("dm "))
         assert dm_line.split()[2] == "200"
+
+
+def test_realtime_100hz_for_20s_loses_no_frame_and_reports_late_ones(small_run):
+    root, _ = small_run
+    domain_id = allocate_domain_id()
+    run_dir = root / "realtime"
+    args = [sys.executable, "-m", "eclips_bringup.loop", "--domain-id", str(domain_id), "--run-dir", str(run_dir),
+            "--bags-dir", str(root / "bags"), "--cache-dir", str(root / "cache"), "--timing", "realtime",
+            "--duration-s", "20", "--record"]
+    for name, value in SMALL.items():
+        if name != "record":
+            args += ["--" + name.replace("_", "-"), str(value)]
+    result = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    rows = {line.split()[0]: line.split() for line in result.stdout.splitlines()
+            if line.split() and line.split()[0] in ("telescope", "wfs", "rtc", "dm", "recorder")}
+    header = next(line.split() for line in result.stdout.splitlines() if line.startswith("node"))
+    for name in ("telescope", "wfs", "rtc", "dm"):
+        row = dict(zip(header, rows[name]))
+        assert row["processed"] == "2000", rows[name]
+        assert (row["rejected"], row["lost"]) == ("0", "0"), rows[name]
+        assert row["late"].isdigit()   # counted and reported, whatever the machine load gives
+    recorder = dict(zip(header, rows["recorder"]))
+    assert (recorder["rejected"], recorder["lost"]) == ("0", "0"), rows["recorder"]
+    assert (run_dir / "bag" / "metadata.yaml").is_file()

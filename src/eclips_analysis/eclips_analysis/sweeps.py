@@ -8,8 +8,8 @@ Usage::
 Writes PNGs (Agg backend) and ``summary.json`` into the output folder
 (default ``results/analytic/``). Contrast uses the optics engineer's
 ``contrast_{sample}.npz`` (``e0``, ``de_modes``, ``dark_hole_mask``,
-``wavelengths_m``) from ``--contrast-dir`` when present, else the labelled
-STAND-IN model.
+``wavelengths_m``) from ``--contrast-dir`` when present, else the project's
+APLC on each sample's PCA modes (the labelled STAND-IN only if the design is missing).
 """
 from __future__ import annotations
 
@@ -47,16 +47,24 @@ QUICK_OVERRIDES = {"magnitudes_v": [-4.0, -1.0, 2.0, 5.0, 8.0, 11.0], "samplings
 FIG8_GAINS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
 
 
-def load_contrast_model(sample: str, num_modes: int, contrast_dir: Path | None
+def load_contrast_model(sample: str, num_modes: int, contrast_dir: Path | None, modes_m: np.ndarray
                         ) -> tuple[ModalContrastModel, bool]:
-    """The sample's coronagraph model if provided, else the STAND-IN (flag False)."""
+    """The sample's coronagraph model: ``contrast_{sample}.npz`` from ``contrast_dir`` if given,
+    else the project's APLC (``eclips_analysis.coronagraph``) applied to the sample's PCA modes.
+
+    The flag is False only for the STAND-IN, used when the APLC design cannot be loaded.
+    """
     path = None if contrast_dir is None else Path(contrast_dir) / f"contrast_{sample}.npz"
     if path is not None and path.exists():
         data = np.load(path)
         model = ModalContrastModel(data["e0"], data["de_modes"][:, :num_modes],
                                    data["dark_hole_mask"], data["wavelengths_m"])
         return model, True
-    return stand_in_model(num_modes), False
+    from eclips_analysis.coronagraph import AplcCoronagraph
+    try:
+        return AplcCoronagraph().contrast_model(modes_m[:num_modes]), True
+    except (OSError, KeyError, ValueError):
+        return stand_in_model(num_modes), False
 
 
 class SweepRunner:
@@ -183,7 +191,8 @@ def figure_contrast(runner: SweepRunner, out: Path, contrast_dir) -> tuple[Path,
     curves, stand_in_used = {}, False
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for sample, color in (("A", "purple"), ("B", "deeppink"), ("C", "orange")):
-        model, real = load_contrast_model(sample, config.num_modes, contrast_dir)
+        model, real = load_contrast_model(sample, config.num_modes, contrast_dir,
+                                          runner.disturbance(sample).modes_m)
         stand_in_used |= not real
         oi = model.mean_intensity(runner.sweep(sample, "integrator", 1000.0, px).residual_var_m2)
         curves[f"{sample}_OI_1kHz"] = oi
@@ -213,7 +222,7 @@ def figure_contrast(runner: SweepRunner, out: Path, contrast_dir) -> tuple[Path,
 def figure_sampling(runner: SweepRunner, out: Path, contrast_dir) -> tuple[Path, dict]:
     """Fig. 14: sample C, predictive control, WFS sampling and loop rate trade."""
     config = runner.config
-    model, real = load_contrast_model("C", config.num_modes, contrast_dir)
+    model, real = load_contrast_model("C", config.num_modes, contrast_dir, runner.disturbance("C").modes_m)
     mags = np.asarray(config.magnitudes_v, float)
     fig, ax = plt.subplots(figsize=(7.5, 4.8))
     table = {}

@@ -23,7 +23,7 @@ from pathlib import Path
 from eclips_common.isolation import allocate_domain_id, isolated_environment
 
 from .monitor import StatusMonitor
-from .nodes import LOOP_NODES
+from .nodes import LOOP_NODES, RECORDER
 from .supervisor import Supervisor
 
 
@@ -112,7 +112,8 @@ def main(argv=None) -> int:
     except (ValueError, OSError) as exc:
         print(f"eclips_loop: error: {exc}", file=sys.stderr)
         return 2
-    return run_loop(str(params_file), args.wall_time_s, args.domain_id)
+    nodes = LOOP_NODES + ((RECORDER,) if spec.record else ())
+    return run_loop(str(params_file), args.wall_time_s, args.domain_id, nodes)
 
 
 if __name__ == "__main__":
