@@ -83,11 +83,15 @@ def main(argv=None) -> int:
     parser.add_argument("--magnitudes-v", nargs="+", type=float, default=[-2.0, 2.0, 6.0])
     parser.add_argument("--pixels-across", nargs="+", type=int, default=[64])
     parser.add_argument("--duration-s", type=float, default=RunSpec.duration_s, help="loop time of each run")
+    parser.add_argument("--grid-size-px", type=int, default=RunSpec.grid_size_px, help="pupil grid")
+    parser.add_argument("--series-duration-s", type=float, default=RunSpec.series_duration_s,
+                        help="length of the synthetic series replayed")
     parser.add_argument("--output-dir", type=Path, default=Path("runs/sweep"))
     parser.add_argument("--bags-dir", type=Path, default=Path("bags"))
     parser.add_argument("--cache-dir", type=Path, default=Path("runs/cache"))
     args = parser.parse_args(argv)
-    base = RunSpec(duration_s=args.duration_s, timing="lockstep", record=True)
+    base = RunSpec(duration_s=args.duration_s, timing="lockstep", record=True, grid_size_px=args.grid_size_px,
+                   series_duration_s=args.series_duration_s)
     grid = [replace(base, sample=s, controller=c, rate_hz=r, magnitude_v=m, pixels_across=p)
             for s, c, r, m, p in itertools.product(args.samples, args.controllers, args.rates_hz,
                                                    args.magnitudes_v, args.pixels_across)]
