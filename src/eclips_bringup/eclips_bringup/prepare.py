@@ -17,6 +17,7 @@ from pathlib import Path
 import yaml
 
 from eclips_analysis.emulator_model import design_loop
+from eclips_common.params import TIMINGS
 from eclips_disturbance import bags
 from eclips_disturbance.cli import write_sample_bag
 from eclips_rtc.calibrate import calibrate_basis
@@ -25,7 +26,6 @@ from eclips_wfs.calibration import Calibration
 
 from .nodes import default_params_file
 
-TIMINGS = ("lockstep", "realtime")
 
 
 @dataclass(frozen=True)

@@ -76,3 +76,33 @@ def declare_parameters(node: Node, params: list[Param]) -> dict:
                 raise ParameterError(node.get_name(), p.name, f"is {value}, must be <= {p.max_value}")
         values[p.name] = value
     return values
+
+
+def load_file(node_name: str, parameter: str, path: str, loader):
+    """``loader(path)`` for a file named by a parameter, any failure reported under its name.
+
+    Raises
+    ------
+    ParameterError
+        If ``path`` is empty or the file cannot be read.
+    """
+    if not path:
+        raise ParameterError(node_name, parameter, "must be set")
+    try:
+        return loader(path)
+    except (OSError, KeyError, ValueError) as exc:
+        raise ParameterError(node_name, parameter, f"could not be read ({path}): {exc}") from exc
+
+
+# What every loop node must agree on: the `/**` section of the loop's parameter file.
+TIMINGS = ("lockstep", "realtime")
+RATE_HZ = Param("rate_hz", 1000.0, "loop frame rate [Hz]; the WFS exposes for the whole frame",
+                min_value=1.0, max_value=10000.0)
+TIMING = Param("timing", "lockstep", "lockstep (simulated time) or realtime (wall clock)", choices=TIMINGS)
+DELAY_FRAMES = Param("delay_frames", 1.5, "pure delay from exposure end to DM application [frames]",
+                     min_value=0.0, max_value=10.0)
+GRID_SIZE_PX = Param("grid_size_px", 128, "pixels across the pupil grid of OPD frames and DM surfaces",
+                     min_value=8, max_value=256)
+PIXELS_ACROSS = Param("pixels_across", 64, "WFS detector pixels across the pupil", choices=(8, 16, 32, 64, 128))
+NUM_MODES = Param("num_modes", 10, "controlled modes (the first of the basis)", min_value=1, max_value=10000)
+BASIS_FILE = Param("basis_file", "", "control basis (PcaBasis npz stored with the bag)")

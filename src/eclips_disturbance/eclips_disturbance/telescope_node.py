@@ -26,7 +26,7 @@ import time
 
 from eclips_common.msgconv import stamp_from_seconds, to_float64_field
 from eclips_common.node import LoopNode, run_node
-from eclips_common.params import Param, ParameterError, declare_parameters
+from eclips_common.params import GRID_SIZE_PX, RATE_HZ, TIMING, Param, declare_parameters, load_file
 from eclips_common.qos import LOOP_QOS, TOPIC_DM_SURFACE, TOPIC_OPD
 from eclips_msgs.msg import DmSurface, OpdFrame
 
@@ -35,9 +35,8 @@ from .replay import MODES, TelescopeSource
 from .synthetic import SAMPLE_NAMES, generate_sample, sample_basis_id
 
 PARAMS = [
-    Param("rate_hz", 100.0, "loop frame rate [Hz]", min_value=1.0, max_value=10000.0),
-    Param("timing", "realtime", "realtime (wall clock) or lockstep (simulated time)",
-          choices=("realtime", "lockstep")),
+    RATE_HZ,
+    TIMING,
     Param("lockstep_lookahead_frames", 2, "frames published ahead of the last answered one (lockstep)",
           min_value=0, max_value=100),
     Param("source", "synthetic", "disturbance source", choices=("synthetic", "bag")),
@@ -46,7 +45,7 @@ PARAMS = [
     Param("series_rate_hz", 400.0, "sampling rate of the synthetic series [Hz]", min_value=1.0, max_value=100000.0),
     Param("seed", 2021, "seed of the synthetic series", min_value=0),
     Param("bag_path", "", "rosbag2 bag of OpdFrame messages (source = bag)"),
-    Param("grid_size_px", 128, "pixels across the pupil grid", min_value=8, max_value=256),
+    GRID_SIZE_PX,
     Param("replay_mode", "loop", "repeat the series or stop at its end", choices=tuple(MODES)),
     Param("offset_s", 0.0, "series time of loop frame 0 [s]", min_value=0.0),
     Param("speed", 1.0, "series seconds per loop second", min_value=1e-3, max_value=1e3),
@@ -83,10 +82,8 @@ class TelescopeNode(LoopNode):
                                                  offset_s=p["offset_s"], speed=p["speed"])
             self.pupil_id, self.pixel_scale_m = series.pupil.pupil_id, series.pupil.pixel_scale_m
         else:
-            if not p["bag_path"]:
-                raise ParameterError(self.get_name(), "bag_path", "must be set when source is 'bag'")
-            source = TelescopeSource.from_bag(p["bag_path"], p["rate_hz"], mode=p["replay_mode"],
-                                              offset_s=p["offset_s"], speed=p["speed"])
+            source = load_file(self.get_name(), "bag_path", p["bag_path"], lambda path: TelescopeSource.from_bag(
+                path, p["rate_hz"], mode=p["replay_mode"], offset_s=p["offset_s"], speed=p["speed"]))
             self.pupil_id = source.basis.pupil_id if source.basis is not None else ""
             self.pixel_scale_m = 15.0 / source.mask.shape[0]
         self.basis_id = source.basis.basis_id if source.basis is not None else ""

@@ -17,7 +17,8 @@ from collections import deque
 
 from eclips_common.msgconv import from_float64_field, stamp_from_seconds, to_float64_field
 from eclips_common.node import LoopNode, run_node
-from eclips_common.params import Param, ParameterError, declare_parameters
+from eclips_common.params import (BASIS_FILE, DELAY_FRAMES, GRID_SIZE_PX, NUM_MODES, RATE_HZ, TIMING, Param,
+                                  ParameterError, declare_parameters, load_file)
 from eclips_common.qos import LOOP_QOS, TOPIC_COMMAND, TOPIC_DM_SURFACE
 from eclips_disturbance.pca import PcaBasis
 from eclips_disturbance.pupil import make_luvoir_a_pupil
@@ -30,14 +31,12 @@ from .driver import DmDriver
 TIMER_EARLY_S = 2e-4
 
 PARAMS = [
-    Param("rate_hz", 100.0, "loop frame rate [Hz]", min_value=1.0, max_value=10000.0),
-    Param("timing", "realtime", "realtime (wall clock) or lockstep (simulated time)",
-          choices=("realtime", "lockstep")),
-    Param("delay_frames", 1.5, "pure delay from exposure end to DM application [frames]",
-          min_value=0.0, max_value=10.0),
-    Param("grid_size_px", 128, "pixels across the pupil grid", min_value=8, max_value=256),
-    Param("basis_file", "", "control basis (PcaBasis npz): the modes the commands are in"),
-    Param("num_modes", 10, "controlled modes (the first of the basis)", min_value=1, max_value=10000),
+    RATE_HZ,
+    TIMING,
+    DELAY_FRAMES,
+    GRID_SIZE_PX,
+    BASIS_FILE,
+    NUM_MODES,
     Param("num_actuators_across", 64, "actuators across the pupil", min_value=2, max_value=256),
     Param("stroke_m", 1e-6, "surface stroke limit of each actuator [m]", min_value=1e-12, max_value=1e-3),
 ]
@@ -56,12 +55,7 @@ class DmNode(LoopNode):
 
     def _build_driver(self) -> tuple[DmDriver, str]:
         p, name = self.p, self.get_name()
-        if not p["basis_file"]:
-            raise ParameterError(name, "basis_file", "must be set")
-        try:
-            basis = PcaBasis.load(p["basis_file"])
-        except (OSError, KeyError, ValueError) as exc:
-            raise ParameterError(name, "basis_file", f"could not be read: {exc}") from exc
+        basis = load_file(name, "basis_file", p["basis_file"], PcaBasis.load)
         n = p["grid_size_px"]
         if basis.modes_m.shape[1:] != (n, n):
             raise ParameterError(name, "basis_file", f"holds modes of shape {basis.modes_m.shape[1:]}, "

@@ -12,7 +12,8 @@ import time
 
 from eclips_common.msgconv import from_float64_field, stamp_from_seconds, to_float64_field
 from eclips_common.node import LoopNode, run_node
-from eclips_common.params import Param, ParameterError, declare_parameters
+from eclips_common.params import (DELAY_FRAMES, NUM_MODES, PIXELS_ACROSS, RATE_HZ, TIMING, Param, ParameterError,
+                                  declare_parameters, load_file)
 from eclips_common.qos import LOOP_QOS, TOPIC_COMMAND, TOPIC_RECONSTRUCTED, TOPIC_WFS_IMAGE
 from eclips_msgs.msg import DmCommand, ModalVector, WfsFrame
 from eclips_wfs.calibration import Calibration
@@ -21,17 +22,15 @@ from .rtc import ControllerSet, ModalRtc
 from .transfer import LoopModel
 
 PARAMS = [
-    Param("rate_hz", 100.0, "loop frame rate [Hz]", min_value=1.0, max_value=10000.0),
-    Param("timing", "realtime", "realtime (wall clock) or lockstep (simulated time)",
-          choices=("realtime", "lockstep")),
-    Param("delay_frames", 1.5, "pure delay from exposure end to DM application [frames]",
-          min_value=0.0, max_value=10.0),
+    RATE_HZ,
+    TIMING,
+    DELAY_FRAMES,
     Param("calibration_file", "", "WFS calibration (npz from eclips_calibrate)"),
     Param("controller_file", "", "per-mode controllers (ControllerSet npz); '' = integrator_gain on every mode"),
     Param("integrator_gain", 0.3, "gain of every mode when no controller_file is given",
           min_value=0.0, max_value=2.0),
-    Param("num_modes", 10, "controlled modes (the first of the basis)", min_value=1, max_value=10000),
-    Param("pixels_across", 64, "WFS detector pixels across the pupil", choices=(8, 16, 32, 64, 128)),
+    NUM_MODES,
+    PIXELS_ACROSS,
 ]
 
 
@@ -52,21 +51,13 @@ class RtcNode(LoopNode):
 
     def _build_rtc(self) -> ModalRtc:
         p, name = self.p, self.get_name()
-        if not p["calibration_file"]:
-            raise ParameterError(name, "calibration_file", "must be set (run eclips_calibrate)")
-        try:
-            calibration = Calibration.load(p["calibration_file"])
-        except (OSError, KeyError, ValueError) as exc:
-            raise ParameterError(name, "calibration_file", f"could not be read: {exc}") from exc
+        calibration = load_file(name, "calibration_file", p["calibration_file"], Calibration.load)
         if calibration.pixels_across != p["pixels_across"]:
             raise ParameterError(name, "pixels_across", f"is {p['pixels_across']}, calibration_file is for "
                                  f"{calibration.pixels_across} px across")
         loop = LoopModel(p["rate_hz"], p["delay_frames"])
         if p["controller_file"]:
-            try:
-                controllers = ControllerSet.load(p["controller_file"])
-            except (OSError, KeyError, ValueError) as exc:
-                raise ParameterError(name, "controller_file", f"could not be read: {exc}") from exc
+            controllers = load_file(name, "controller_file", p["controller_file"], ControllerSet.load)
             if controllers.basis_id != calibration.basis_id:
                 raise ParameterError(name, "controller_file", f"is for basis '{controllers.basis_id}', "
                                      f"the calibration for '{calibration.basis_id}'")

@@ -23,7 +23,8 @@ import numpy as np
 
 from eclips_common.msgconv import from_float64_field, stamp_from_seconds, to_float64_field
 from eclips_common.node import LoopNode, run_node
-from eclips_common.params import Param, ParameterError, declare_parameters
+from eclips_common.params import (BASIS_FILE, DELAY_FRAMES, GRID_SIZE_PX, PIXELS_ACROSS, RATE_HZ, TIMING, Param,
+                                  ParameterError, declare_parameters, load_file)
 from eclips_common.qos import (LOOP_QOS, TOPIC_DM_SURFACE, TOPIC_OPD, TOPIC_TRUE_DISTURBANCE,
                                TOPIC_TRUE_RESIDUAL, TOPIC_WFS_IMAGE)
 from eclips_disturbance.pca import PcaBasis
@@ -35,18 +36,16 @@ from .sensor import ExposureModel, last_command_affecting
 from .zwfs import DEFAULT_DOT_DIAMETER_LOD, make_zwfs_pair
 
 PARAMS = [
-    Param("rate_hz", 100.0, "loop frame rate [Hz]; exposure = 1 / rate", min_value=1.0, max_value=10000.0),
-    Param("timing", "realtime", "realtime (wall clock) or lockstep (simulated time)",
-          choices=("realtime", "lockstep")),
-    Param("delay_frames", 1.5, "pure delay from exposure end to DM application [frames]",
-          min_value=0.0, max_value=10.0),
-    Param("grid_size_px", 128, "pixels across the pupil grid of the OPD frames", min_value=8, max_value=256),
-    Param("pixels_across", 64, "WFS detector pixels across the pupil", choices=(8, 16, 32, 64, 128)),
+    RATE_HZ,
+    TIMING,
+    DELAY_FRAMES,
+    GRID_SIZE_PX,
+    PIXELS_ACROSS,
     Param("dot_diameter_lod", DEFAULT_DOT_DIAMETER_LOD, "ZWFS dot diameter [lambda/D]", min_value=0.1, max_value=10.0),
     Param("magnitude_v", 5.0, "V magnitude of the guide star", min_value=-10.0, max_value=25.0),
     Param("read_noise_e", 1.0, "detector read noise [e- rms]", min_value=0.0, max_value=100.0),
     Param("seed", 1, "seed of the photon and read noise", min_value=0),
-    Param("basis_file", "", "control basis (PcaBasis npz) for the ground-truth projections; '' = none"),
+    BASIS_FILE,
 ]
 
 
@@ -76,13 +75,10 @@ class WfsNode(LoopNode):
         self.create_subscription(DmSurface, TOPIC_DM_SURFACE, self.on_dm, LOOP_QOS)
 
     def _load_basis(self) -> PcaBasis | None:
-        path = self.p["basis_file"]
-        if not path:
+        # Without a basis the node still senses; it only publishes no ground truth.
+        if not self.p["basis_file"]:
             return None
-        try:
-            basis = PcaBasis.load(path)
-        except (OSError, KeyError, ValueError) as exc:
-            raise ParameterError(self.get_name(), "basis_file", f"could not be read: {exc}") from exc
+        basis = load_file(self.get_name(), "basis_file", self.p["basis_file"], PcaBasis.load)
         if basis.modes_m.shape[1:] != self.dm_shape:
             raise ParameterError(self.get_name(), "basis_file",
                                  f"holds modes of shape {basis.modes_m.shape[1:]}, grid_size_px is {self.dm_shape[0]}")
