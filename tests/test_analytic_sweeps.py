@@ -75,5 +75,6 @@ def test_cli_writes_figures_and_summary(tmp_path):
                  "fig15_random_pistons"):
         assert (out / f"{name}.png").stat().st_size > 10_000
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["contrast"]["stand_in"] is True
+    # The project's APLC design is committed: the contrast figures use it, not the stand-in.
+    assert summary["contrast"]["stand_in"] is False
     assert len(summary["B_OI_1kHz_total_rms_pm"]) == 2

@@ -121,3 +121,34 @@ def test_realtime_100hz_for_20s_loses_no_frame_and_reports_late_ones(small_run):
     recorder = dict(zip(header, rows["recorder"]))
     assert (recorder["rejected"], recorder["lost"]) == ("0", "0"), rows["recorder"]
     assert (run_dir / "bag" / "metadata.yaml").is_file()
+
+
+def test_two_runs_on_one_machine_do_not_cross_talk(small_run):
+    """Each run locks its own ROS domain: run together, each sees only its own frames."""
+    root, _ = small_run
+    processes = []
+    for name in ("first", "second"):
+        args = [sys.executable, "-m", "eclips_bringup.loop", "--run-dir", str(root / f"isolation_{name}"),
+                "--bags-dir", str(root / "bags"), "--cache-dir", str(root / "cache"), "--no-record",
+                "--timing", "realtime", "--duration-s", "4"]
+        for key, value in SMALL.items():
+            if key != "record":
+                args += ["--" + key.replace("_", "-"), str(value)]
+        processes.append(subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+    try:
+        outputs = [p.communicate(timeout=300)[0] for p in processes]
+    finally:
+        for p in processes:
+            p.kill()
+    domains = set()
+    for process, output in zip(processes, outputs):
+        assert process.returncode == 0, output
+        domains.add(next(line for line in output.splitlines() if "ROS domain" in line).split("ROS domain ")[1].split()[0])
+        header = next(line.split() for line in output.splitlines() if line.startswith("node"))
+        for line in output.splitlines():
+            fields = line.split()
+            if fields and fields[0] in ("telescope", "wfs", "rtc", "dm"):
+                row = dict(zip(header, fields))
+                # Frames of the other run would show up as duplicates (rejected) or extra frames.
+                assert (row["processed"], row["rejected"]) == ("400", "0"), line
+    assert len(domains) == 2

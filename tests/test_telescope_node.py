@@ -34,7 +34,7 @@ def telescope(ros_context, small_bag, **overrides):
 
 
 def test_lockstep_replays_every_frame_of_the_bag_as_the_loop_answers(ros_context, spin_until, small_bag):
-    node = telescope(ros_context, small_bag, timing="lockstep", lockstep_lookahead_frames=0)
+    node = telescope(ros_context, small_bag, timing="lockstep", lockstep_lookahead_frames=0, wait_for_loop=False)
     probe = Node("fake_loop", context=ros_context)
     answer = probe.create_publisher(DmSurface, TOPIC_DM_SURFACE, LOOP_QOS)
     frames = []
@@ -59,7 +59,7 @@ def test_lockstep_replays_every_frame_of_the_bag_as_the_loop_answers(ros_context
 
 
 def test_realtime_publishes_at_the_loop_rate(ros_context, spin_until, small_bag):
-    node = telescope(ros_context, small_bag, timing="realtime", max_frames=50)
+    node = telescope(ros_context, small_bag, timing="realtime", max_frames=50, wait_for_loop=False)
     probe = Node("listener", context=ros_context)
     arrivals = []
     probe.create_subscription(OpdFrame, TOPIC_OPD, lambda msg: arrivals.append(time.monotonic()), LOOP_QOS)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import rclpy
 from rclpy.context import Context
@@ -20,6 +21,7 @@ class StatusMonitor:
         rclpy.init(context=self.context, domain_id=env_domain_id)
         self.node = Node("eclips_monitor", context=self.context)
         self.latest: dict[str, LoopStatus] = {}
+        self._dm_progress = (-1, time.monotonic())
         self.node.create_subscription(LoopStatus, TOPIC_STATUS, self._on_status, STATUS_QOS)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
@@ -35,11 +37,19 @@ class StatusMonitor:
         self.node.destroy_node()
         self.context.try_shutdown()
 
-    def finished(self) -> bool:
-        """The telescope has published its last frame and the DM has answered it."""
+    def finished(self, settle_s: float = 3.0) -> bool:
+        """The telescope has published its last frame and the DM has answered it.
+
+        Also true when the DM has made no progress for ``settle_s`` after the
+        telescope finished: frames lost on the way must not keep the run alive.
+        """
         telescope, dm = self.latest.get("telescope"), self.latest.get("dm")
-        return (telescope is not None and dm is not None and telescope.state == "finished"
-                and dm.frames_processed >= telescope.frames_processed)
+        if telescope is None or dm is None or telescope.state != "finished":
+            return False
+        now_s = time.monotonic()
+        if dm.frames_processed != self._dm_progress[0]:
+            self._dm_progress = (dm.frames_processed, now_s)
+        return dm.frames_processed >= telescope.frames_processed or now_s - self._dm_progress[1] > settle_s
 
     def summary(self) -> str:
         """A table of the frame accounting of every node seen."""

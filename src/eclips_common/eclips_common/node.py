@@ -117,6 +117,8 @@ def run_node(node_class, args=None) -> int:
     finally:
         node.state = "stopped"
         node.publish_status()
+        # Delivery is asynchronous: give the final counters time to leave.
+        time.sleep(0.2)
         executor.remove_node(node)
         node.destroy_node()
         rclpy.try_shutdown()

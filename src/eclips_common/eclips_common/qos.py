@@ -1,14 +1,15 @@
 """Quality-of-service profiles of the loop topics.
 
 Loop data is RELIABLE with a short history: a late frame must arrive late (and be
-counted), not vanish. Telemetry tolerates loss.
+counted), not vanish. Telemetry is reliable too: the last status a node sends as
+it stops carries its final counters.
 """
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 LOOP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                       reliability=ReliabilityPolicy.RELIABLE)
 STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
-                        reliability=ReliabilityPolicy.BEST_EFFORT)
+                        reliability=ReliabilityPolicy.RELIABLE)
 
 TOPIC_OPD = "/telescope/opd"
 TOPIC_WFS_IMAGE = "/wfs/image"

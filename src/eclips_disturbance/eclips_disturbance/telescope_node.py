@@ -27,7 +27,7 @@ import time
 from eclips_common.msgconv import stamp_from_seconds, to_float64_field
 from eclips_common.node import LoopNode, run_node
 from eclips_common.params import GRID_SIZE_PX, RATE_HZ, TIMING, Param, declare_parameters, load_file
-from eclips_common.qos import LOOP_QOS, TOPIC_DM_SURFACE, TOPIC_OPD
+from eclips_common.qos import LOOP_QOS, TOPIC_COMMAND, TOPIC_DM_SURFACE, TOPIC_OPD, TOPIC_WFS_IMAGE
 from eclips_msgs.msg import DmSurface, OpdFrame
 
 from .pca import pca
@@ -52,6 +52,7 @@ PARAMS = [
     Param("exposure_average", True, "publish the OPD averaged over each frame's exposure"),
     Param("max_frames", 0, "stop publishing after this many frames (0: never)", min_value=0),
     Param("min_subscribers", 1, "OPD subscribers (WFS, recorder) to wait for before frame 0", min_value=0),
+    Param("wait_for_loop", True, "before frame 0, wait until every hop of the loop has its subscriber"),
 ]
 
 
@@ -134,8 +135,9 @@ class TelescopeNode(LoopNode):
         self.publish_frame(now_s)
 
     def start(self) -> None:
-        if (self.pub.get_subscription_count() < self.p["min_subscribers"]
-                or self.count_publishers(TOPIC_DM_SURFACE) == 0):
+        if self.pub.get_subscription_count() < self.p["min_subscribers"]:
+            return
+        if self.p["wait_for_loop"] and not self._loop_connected():
             return
         self.timer.cancel()
         self.started = True
@@ -143,6 +145,11 @@ class TelescopeNode(LoopNode):
             self.timer = self.create_timer(self.period_s, self.tick)
         else:
             self.publish_allowed()
+
+    def _loop_connected(self) -> bool:
+        """Every hop of the loop has its subscriber in the ROS graph (WFS -> RTC -> DM -> WFS)."""
+        return (self.count_subscribers(TOPIC_WFS_IMAGE) > 0 and self.count_subscribers(TOPIC_COMMAND) > 0
+                and self.count_subscribers(TOPIC_DM_SURFACE) > 1 and self.count_publishers(TOPIC_DM_SURFACE) > 0)
 
     def on_answer(self, msg: DmSurface) -> None:
         self.last_answered = max(self.last_answered, msg.answers_frame_index)
