@@ -146,8 +146,8 @@ def test_metadata_carries_what_ros2_bag_info_reads(recorded_bag):
     assert topics[TOPIC_TRUE_RESIDUAL]["topic_metadata"]["type"] == "eclips_msgs/msg/ModalVector"
     assert topics[TOPIC_TRUE_RESIDUAL]["topic_metadata"]["type_description_hash"].startswith("RIHS01_")
     qos = topics[TOPIC_OPD]["topic_metadata"]["offered_qos_profiles"][0]
-    assert qos["reliability"] == "reliable" and qos["depth"] == 10
-    assert topics[TOPIC_STATUS]["topic_metadata"]["offered_qos_profiles"][0]["reliability"] == "best_effort"
+    assert qos["reliability"] == "reliable" and qos["depth"] == LOOP_QOS.depth
+    assert topics[TOPIC_STATUS]["topic_metadata"]["offered_qos_profiles"][0]["reliability"] == "reliable"  # telemetry carries the final counters reliably
     assert info["message_count"] == sum(t["message_count"] for t in topics.values())
     # Receive times of a 2 s run at 250 Hz.
     assert 1.5e9 < info["duration"]["nanoseconds"] < 10e9

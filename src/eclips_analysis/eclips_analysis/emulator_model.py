@@ -82,13 +82,14 @@ class LoopDesign:
         folded = _folded_boxcar_psd(model.f_hz, model.psd_m2_per_hz, f_hz, loop)
         variance = np.empty(model.num_modes)
         for k in range(model.num_modes):
-            num, den = controller_polynomials(self.solution.a[k], self.solution.b[k])
-            # H = B / (B + P A): finite at the integrator's pole (B = 0 at f = 0).
-            b_z = npoly.polyval(z_inverse, den)
-            pa_z = plant * npoly.polyval(z_inverse, num)
-            rejection, noise = b_z / (b_z + pa_z), pa_z / (b_z + pa_z)
             if np.all(self.solution.a[k] == 0):
                 rejection, noise = np.ones_like(f_hz), np.zeros_like(f_hz)
+            else:
+                num, den = controller_polynomials(self.solution.a[k], self.solution.b[k])
+                # H = B / (B + P A): finite at the integrator's pole (B = 0 at f = 0).
+                b_z = npoly.polyval(z_inverse, den)
+                pa_z = plant * npoly.polyval(z_inverse, num)
+                rejection, noise = b_z / (b_z + pa_z), pa_z / (b_z + pa_z)
             variance[k] = (trapezoid(folded[k] * np.abs(rejection) ** 2, f_hz)
                            + self.noise_psd_m2_per_hz[k] * trapezoid(np.abs(noise) ** 2, f_hz))
         return variance

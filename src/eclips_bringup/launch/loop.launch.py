@@ -1,4 +1,11 @@
-"""Start the whole loop on a ROS 2 install: ros2 launch eclips_bringup loop.launch.py [params_file:=...]."""
+"""Start the whole loop, recorder included, on a ROS 2 install.
+
+    ros2 launch eclips_bringup loop.launch.py params_file:=runs/<run>/params.yaml
+
+The parameter file of a prepared run (``eclips_loop --run-dir ...`` writes one with
+the bag, basis, calibration and controllers filled in); the installed
+``config/loop.yaml`` holds the defaults but names no input files.
+"""
 import os
 
 from ament_index_python.packages import get_package_share_directory
@@ -7,7 +14,7 @@ from launch.actions import DeclareLaunchArgument
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
-from eclips_bringup.nodes import LOOP_NODES
+from eclips_bringup.nodes import LOOP_NODES, RECORDER
 
 
 def generate_launch_description():
@@ -18,4 +25,4 @@ def generate_launch_description():
                                description="ROS 2 parameter file for all loop nodes")]
         + [Node(package=spec.package, executable=spec.executable, name=spec.name,
                 parameters=[params_file], output="screen")
-           for spec in LOOP_NODES])
+           for spec in LOOP_NODES + (RECORDER,)])

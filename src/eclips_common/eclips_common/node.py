@@ -27,7 +27,8 @@ class LoopNode(Node):
 
     def __init__(self, node_name: str, status_rate_hz: float = 1.0, **kwargs):
         super().__init__(node_name, **kwargs)
-        self.state = "running"
+        self.state = "waiting"
+        self.outputs = []
         self.frames_processed = 0
         self.frames_rejected = 0
         self.frames_late = 0
@@ -39,6 +40,20 @@ class LoopNode(Node):
         self.last_message = ""
         self._status_pub = self.create_publisher(LoopStatus, TOPIC_STATUS, STATUS_QOS)
         self._status_timer = self.create_timer(1.0 / status_rate_hz, self.publish_status)
+        self._connect_timer = self.create_timer(0.05, self._check_connected)
+
+    def _check_connected(self) -> None:
+        """Leave "waiting" once every publisher in ``outputs`` has a matched subscriber.
+
+        Seeing a subscriber in the ROS graph does not mean it is matched: a message
+        published before the match is lost, which in lockstep stalls the loop. So
+        the telescope waits for every node to report it is connected.
+        """
+        if all(pub.get_subscription_count() > 0 for pub in self.outputs):
+            self._connect_timer.cancel()
+            if self.state == "waiting":
+                self.state = "running"
+            self.publish_status()
 
     def count_processed(self, frame_index: int, started_s: float) -> None:
         busy_s = time.perf_counter() - started_s

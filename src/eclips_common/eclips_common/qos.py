@@ -1,12 +1,13 @@
 """Quality-of-service profiles of the loop topics.
 
-Loop data is RELIABLE with a short history: a late frame must arrive late (and be
-counted), not vanish. Telemetry is reliable too: the last status a node sends as
+Loop data is RELIABLE with a history of 100 messages (1 s at 100 Hz, 0.1 s at
+1 kHz): a reader stalled by CPU contention on two cores catches up late (and counts
+it) instead of losing frames the writer's history no longer holds. Telemetry is reliable too: the last status a node sends as
 it stops carries its final counters.
 """
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-LOOP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+LOOP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                       reliability=ReliabilityPolicy.RELIABLE)
 STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
                         reliability=ReliabilityPolicy.RELIABLE)

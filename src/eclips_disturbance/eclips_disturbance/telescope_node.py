@@ -27,12 +27,15 @@ import time
 from eclips_common.msgconv import stamp_from_seconds, to_float64_field
 from eclips_common.node import LoopNode, run_node
 from eclips_common.params import GRID_SIZE_PX, RATE_HZ, TIMING, Param, declare_parameters, load_file
-from eclips_common.qos import LOOP_QOS, TOPIC_COMMAND, TOPIC_DM_SURFACE, TOPIC_OPD, TOPIC_WFS_IMAGE
-from eclips_msgs.msg import DmSurface, OpdFrame
+from eclips_common.qos import LOOP_QOS, STATUS_QOS, TOPIC_DM_SURFACE, TOPIC_OPD, TOPIC_STATUS
+from eclips_msgs.msg import DmSurface, LoopStatus, OpdFrame
 
 from .pca import pca
 from .replay import MODES, TelescopeSource
 from .synthetic import SAMPLE_NAMES, generate_sample, sample_basis_id
+
+# The nodes whose outputs must be connected before frame 0 (wait_for_loop).
+LOOP_PEERS = ("wfs", "rtc", "dm")
 
 PARAMS = [
     RATE_HZ,
@@ -52,7 +55,7 @@ PARAMS = [
     Param("exposure_average", True, "publish the OPD averaged over each frame's exposure"),
     Param("max_frames", 0, "stop publishing after this many frames (0: never)", min_value=0),
     Param("min_subscribers", 1, "OPD subscribers (WFS, recorder) to wait for before frame 0", min_value=0),
-    Param("wait_for_loop", True, "before frame 0, wait until every hop of the loop has its subscriber"),
+    Param("wait_for_loop", True, "before frame 0, wait until WFS, RTC and DM report their outputs connected"),
 ]
 
 
@@ -67,6 +70,8 @@ class TelescopeNode(LoopNode):
         self.pub = self.create_publisher(OpdFrame, TOPIC_OPD, LOOP_QOS)
         self.t0_s = None
         self.started = False
+        self.peer_states = {}
+        self.create_subscription(LoopStatus, TOPIC_STATUS, self.on_status, STATUS_QOS)
         self.create_subscription(DmSurface, TOPIC_DM_SURFACE, self.on_answer, LOOP_QOS)
         # Frame 0 waits until the loop (and the recorder) are connected: frames
         # published before would be lost to them.
@@ -147,9 +152,11 @@ class TelescopeNode(LoopNode):
             self.publish_allowed()
 
     def _loop_connected(self) -> bool:
-        """Every hop of the loop has its subscriber in the ROS graph (WFS -> RTC -> DM -> WFS)."""
-        return (self.count_subscribers(TOPIC_WFS_IMAGE) > 0 and self.count_subscribers(TOPIC_COMMAND) > 0
-                and self.count_subscribers(TOPIC_DM_SURFACE) > 1 and self.count_publishers(TOPIC_DM_SURFACE) > 0)
+        """WFS, RTC and DM have each reported that their output is matched (LoopNode.outputs)."""
+        return all(self.peer_states.get(name, "waiting") != "waiting" for name in LOOP_PEERS)
+
+    def on_status(self, msg: LoopStatus) -> None:
+        self.peer_states[msg.node_name] = msg.state
 
     def on_answer(self, msg: DmSurface) -> None:
         self.last_answered = max(self.last_answered, msg.answers_frame_index)

@@ -51,6 +51,7 @@ class DmNode(LoopNode):
         self.period_s = 1.0 / self.p["rate_hz"]
         self.queue = deque()
         self.pub = self.create_publisher(DmSurface, TOPIC_DM_SURFACE, LOOP_QOS)
+        self.outputs = [self.pub]
         self.create_subscription(DmCommand, TOPIC_COMMAND, self.on_command, LOOP_QOS)
 
     def _build_driver(self) -> tuple[DmDriver, str]:

@@ -45,6 +45,7 @@ class RtcNode(LoopNode):
         self.last_wfs_index = -1
         self.cmd_pub = self.create_publisher(DmCommand, TOPIC_COMMAND, LOOP_QOS)
         self.res_pub = self.create_publisher(ModalVector, TOPIC_RECONSTRUCTED, LOOP_QOS)
+        self.outputs = [self.cmd_pub]
         self.create_subscription(WfsFrame, TOPIC_WFS_IMAGE, self.on_image, LOOP_QOS)
         self.get_logger().info(f"{self.rtc.num_modes} modes of {self.basis_id}, "
                                f"{self.p['rate_hz']} Hz, {self.p['delay_frames']} frames delay")

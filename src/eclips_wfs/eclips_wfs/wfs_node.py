@@ -71,6 +71,7 @@ class WfsNode(LoopNode):
         self.image_pub = self.create_publisher(WfsFrame, TOPIC_WFS_IMAGE, LOOP_QOS)
         self.residual_pub = self.create_publisher(ModalVector, TOPIC_TRUE_RESIDUAL, LOOP_QOS)
         self.disturbance_pub = self.create_publisher(ModalVector, TOPIC_TRUE_DISTURBANCE, LOOP_QOS)
+        self.outputs = [self.image_pub]
         self.create_subscription(OpdFrame, TOPIC_OPD, self.on_opd, LOOP_QOS)
         self.create_subscription(DmSurface, TOPIC_DM_SURFACE, self.on_dm, LOOP_QOS)
 
