@@ -20,6 +20,7 @@ import matplotlib
 
 matplotlib.use("Agg")  # files only: no display on the loop machines
 import matplotlib.pyplot as plt  # noqa: E402
+from .figures import save_figure
 import numpy as np  # noqa: E402
 
 PM_PER_M = 1e12
@@ -66,9 +67,7 @@ def plot_psd(analysis, path: Path) -> None:
     _clip_dynamic_range(ax_total)
     for ax in (ax_total, ax_modes):
         ax.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def _clip_dynamic_range(ax, decades: float = 10.0) -> None:
@@ -98,9 +97,7 @@ def plot_residual(analysis, path: Path) -> None:
     ax_total.legend()
     for ax in (ax_modes, ax_total):
         ax.grid(True, alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def plot_contrast(analysis, path: Path) -> None:
@@ -122,9 +119,7 @@ def plot_contrast(analysis, path: Path) -> None:
     ax.title.set_fontsize("small")
     ax.legend(fontsize="small")
     ax.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def plot_comparison(analyses, path: Path) -> None:
@@ -136,9 +131,7 @@ def plot_comparison(analyses, path: Path) -> None:
     _clip_dynamic_range(ax)
     ax.legend(fontsize="small")
     ax.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def _run_section(analysis, files: dict) -> str:

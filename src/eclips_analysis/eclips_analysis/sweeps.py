@@ -28,6 +28,7 @@ import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (backend must be chosen first)
+from eclips_analysis.figures import save_figure  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
@@ -118,9 +119,7 @@ def figure_transfer_functions(config: AnalyticConfig, out: Path) -> Path:
         ax.grid(True, which="both", alpha=0.3)
     axes[0].legend(fontsize=7)
     path = out / "fig08_transfer_functions.png"
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
     return path
 
 
@@ -144,9 +143,7 @@ def figure_residual_vs_magnitude(runner: SweepRunner, out: Path) -> Path:
         ax.set_title(f"sample B, {controller}, {rate:g} Hz, {px} px")
     axes[0].legend(fontsize=7, ncol=2)
     path = out / "fig11_residual_vs_magnitude.png"
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
     return path
 
 
@@ -171,9 +168,7 @@ def figure_psd_before_after(runner: SweepRunner, out: Path) -> Path:
     axes[0].set_ylabel("PSD [m^2/Hz]")
     axes[0].legend()
     path = out / "fig12_psd_before_after.png"
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
     return path
 
 
@@ -212,9 +207,7 @@ def figure_contrast(runner: SweepRunner, out: Path, contrast_dir) -> tuple[Path,
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     path = out / "fig13_contrast_vs_magnitude.png"
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
     curves["stand_in"] = stand_in_used
     return path, curves
 
@@ -237,9 +230,7 @@ def figure_sampling(runner: SweepRunner, out: Path, contrast_dir) -> tuple[Path,
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
     path = out / "fig14_wfs_sampling.png"
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
     keys = list(table)
     best = [keys[j] for j in np.argmin(np.array([table[k] for k in keys]), axis=0)]
     return path, {"curves": table, "best_per_magnitude": best}
@@ -254,9 +245,7 @@ def figure_pistons(runner: SweepRunner, out: Path) -> tuple[Path, dict]:
     ax.set_title(f"random segment pistons, predictive, 100 Hz, {px} px")
     ax.legend(fontsize=7, ncol=2)
     path = out / "fig15_random_pistons.png"
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
     fractions = runner.disturbance("pistons").variance_fraction
     return path, {"total_rms_pm": sweep.total_rms_m * 1e12,
                   "open_loop_rms_pm": float(np.sqrt(sweep.open_loop_var_m2.sum()) * 1e12),

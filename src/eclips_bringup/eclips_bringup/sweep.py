@@ -20,6 +20,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (backend must be chosen first)
+from eclips_analysis.figures import save_figure  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from .loop import run_loop  # noqa: E402
@@ -67,9 +68,7 @@ def plot(points: list[tuple[RunSpec, dict]], output_dir: Path) -> list[Path]:
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
         path = output_dir / name
-        fig.tight_layout()
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
+        save_figure(fig, path)
         paths.append(path)
     return paths
 
