@@ -32,7 +32,8 @@ from .nodes import default_params_file
 class RunSpec:
     """The choices that define one closed-loop run (defaults: the README's main job).
 
-    ``bag_path`` replays a bag of one's own (with its basis) instead of the sample.
+    ``bag_path`` replays a bag of one's own (with its basis) instead of the sample;
+    ``time_log_dir`` makes every node write its per-frame event times there.
     """
 
     sample: str = "B"
@@ -50,6 +51,7 @@ class RunSpec:
     grid_size_px: int = 128
     record: bool = True
     bag_path: str = ""
+    time_log_dir: str = ""
 
     def __post_init__(self):
         if self.timing not in TIMINGS:
@@ -123,7 +125,7 @@ def prepare_run(spec: RunSpec, run_dir: Path, bags_dir: Path = Path("bags"),
     params = yaml.safe_load(Path(template or default_params_file()).read_text())
     _update(params, "/**", rate_hz=float(spec.rate_hz), timing=spec.timing, delay_frames=float(spec.delay_frames),
             grid_size_px=int(spec.grid_size_px), num_modes=int(spec.num_modes), basis_file=str(basis_file),
-            pixels_across=int(spec.pixels_across))
+            pixels_across=int(spec.pixels_across), time_log_dir=str(spec.time_log_dir))
     _update(params, "telescope", source="bag", bag_path=str(bag), max_frames=spec.num_frames,
             min_subscribers=2 if spec.record else 1)
     _update(params, "wfs", magnitude_v=float(spec.magnitude_v), seed=int(spec.seed))

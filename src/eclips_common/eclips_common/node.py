@@ -13,8 +13,12 @@ from rclpy.signals import SignalHandlerOptions
 from eclips_msgs.msg import LoopStatus
 
 from .msgconv import stamp_from_seconds
-from .params import ParameterError
+from .params import Param, ParameterError, declare_parameters
 from .qos import STATUS_QOS, TOPIC_STATUS
+from .timing_log import FrameTimeLog
+
+TIME_LOG_DIR = Param("time_log_dir", "", "write per-frame event times to <dir>/<node>.npz when the node "
+                     "stops ('' = off; for the latency benchmark)")
 
 
 class LoopNode(Node):
@@ -22,7 +26,8 @@ class LoopNode(Node):
 
     Subclasses call :meth:`count_processed` (with the callback's start time) and
     :meth:`count_rejected` from their callbacks; the telemetry goes out at
-    ``status_rate_hz`` on one shared topic, one message per node.
+    ``status_rate_hz`` on one shared topic, one message per node. ``times``
+    keeps per-frame event times when ``time_log_dir`` is set.
     """
 
     def __init__(self, node_name: str, status_rate_hz: float = 1.0, **kwargs):
@@ -38,6 +43,8 @@ class LoopNode(Node):
         self._busy_max_s = 0.0
         self.latency_last_s = 0.0
         self.last_message = ""
+        log_dir = declare_parameters(self, [TIME_LOG_DIR])["time_log_dir"]
+        self.times = FrameTimeLog(f"{log_dir}/{self.get_name()}.npz" if log_dir else "")
         self._status_pub = self.create_publisher(LoopStatus, TOPIC_STATUS, STATUS_QOS)
         self._status_timer = self.create_timer(1.0 / status_rate_hz, self.publish_status)
         self._connect_timer = self.create_timer(0.05, self._check_connected)
@@ -132,6 +139,7 @@ def run_node(node_class, args=None) -> int:
     finally:
         node.state = "stopped"
         node.publish_status()
+        node.times.save()
         # Delivery is asynchronous: give the final counters time to leave.
         time.sleep(0.2)
         executor.remove_node(node)

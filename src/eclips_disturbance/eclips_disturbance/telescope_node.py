@@ -124,6 +124,8 @@ class TelescopeNode(LoopNode):
         msg.grid_size_px = opd_m.shape[0]
         msg.opd_m = to_float64_field(opd_m)
         self.pub.publish(msg)
+        self.times.mark("exposure_end", k, exposure_end_s)
+        self.times.mark("published", k, time.time())
         self.count_processed(k, started)
         self.frame_index += 1
 

@@ -69,6 +69,7 @@ class DmNode(LoopNode):
 
     def on_command(self, msg: DmCommand) -> None:
         started = time.perf_counter()
+        self.times.mark("received", msg.answers_frame_index, time.time())
         if msg.space != DmCommand.MODAL or msg.basis_id != self.basis_id:
             self.count_rejected(f"command {msg.frame_index}: basis '{msg.basis_id}' space {msg.space}, "
                                 f"expected modal '{self.basis_id}'")
@@ -121,6 +122,8 @@ class DmNode(LoopNode):
         out.header.stamp = stamp_from_seconds(applied_s)
         out.opd_m = to_float64_field(opd_m)
         self.pub.publish(out)
+        self.times.mark("applied", command.answers_frame_index, applied_s)
+        self.times.mark("due", command.answers_frame_index, self.driver.apply_time_s(command.exposure_end_s))
 
 
 def main(args=None):

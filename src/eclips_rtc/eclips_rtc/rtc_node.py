@@ -80,6 +80,7 @@ class RtcNode(LoopNode):
 
     def on_image(self, msg: WfsFrame) -> None:
         started = time.perf_counter()
+        self.times.mark("received", msg.frame_index, time.time())
         if msg.frame_index <= self.last_wfs_index:
             self.count_rejected(f"WFS frame {msg.frame_index} out of order or duplicate "
                                 f"(last {self.last_wfs_index})")
@@ -105,6 +106,7 @@ class RtcNode(LoopNode):
         cmd.header.stamp = stamp
         cmd.values_m = to_float64_field(command_m)
         self.cmd_pub.publish(cmd)
+        self.times.mark("published", msg.frame_index, time.time())
         self.command_index += 1
         self.count_processed(msg.frame_index, started)
 

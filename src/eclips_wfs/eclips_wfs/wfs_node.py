@@ -86,6 +86,7 @@ class WfsNode(LoopNode):
         return basis
 
     def on_dm(self, msg: DmSurface) -> None:
+        self.times.mark("dm_received", msg.answers_frame_index, time.time())
         try:
             opd_m = from_float64_field(msg.opd_m, self.dm_shape, name="DmSurface.opd_m").copy()
             self.exposure.dm.add(msg.applied_time_s, opd_m)
@@ -98,6 +99,7 @@ class WfsNode(LoopNode):
         self.process_ready()
 
     def on_opd(self, msg: OpdFrame) -> None:
+        self.times.mark("received", msg.frame_index, time.time())
         if msg.frame_index < self.next_frame or msg.frame_index in self.pending:
             self.count_rejected(f"OPD frame {msg.frame_index} duplicate or out of order "
                                 f"(next expected {self.next_frame})")
@@ -144,6 +146,7 @@ class WfsNode(LoopNode):
         out.header.stamp = stamp
         out.image_e = to_float64_field(result.image_e)
         self.image_pub.publish(out)
+        self.times.mark("published", msg.frame_index, time.time())
         if self.basis is not None:
             truths = self.basis.project(np.stack([opd_m, result.residual_opd_m]), remove_mean=False)
             for pub, quantity, coefficients_m in ((self.disturbance_pub, ModalVector.DISTURBANCE, truths[0]),
