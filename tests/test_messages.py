@@ -30,6 +30,8 @@ def sample(msg_type):
             values[name] = int(rng.integers(1, 200))
         elif kind == "string":
             values[name] = f"{name}-value"
+        elif kind == "boolean":
+            values[name] = True
         else:
             raise AssertionError(f"untested field kind {kind} in {msg_type.__name__}")
     return msg_type(**values)

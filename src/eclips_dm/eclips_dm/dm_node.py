@@ -50,6 +50,7 @@ class DmNode(LoopNode):
         self.pupil_id = f"luvoir_a_{self.p['grid_size_px']}px"
         self.period_s = 1.0 / self.p["rate_hz"]
         self.queue = deque()
+        self.last_answered = -1
         self.pub = self.create_publisher(DmSurface, TOPIC_DM_SURFACE, LOOP_QOS)
         self.outputs = [self.pub]
         self.create_subscription(DmCommand, TOPIC_COMMAND, self.on_command, LOOP_QOS)
@@ -74,11 +75,16 @@ class DmNode(LoopNode):
             self.count_rejected(f"command {msg.frame_index}: basis '{msg.basis_id}' space {msg.space}, "
                                 f"expected modal '{self.basis_id}'")
             return
+        if not msg.safe_state and msg.answers_frame_index <= self.last_answered:
+            self.count_rejected(f"command {msg.frame_index} answers frame {msg.answers_frame_index}, "
+                                f"after one answering frame {self.last_answered} (out of order or duplicate)")
+            return
         try:
             values_m = from_float64_field(msg.values_m, (self.driver.num_modes,), name="DmCommand.values_m")
         except ValueError as exc:
             self.count_rejected(f"command {msg.frame_index}: {exc}")
             return
+        self.last_answered = max(self.last_answered, msg.answers_frame_index)
         opd_m, clipped = self.driver.opd_m(values_m)
         apply_s = self.driver.apply_time_s(msg.exposure_end_s)
         if self.p["timing"] == "lockstep":

@@ -8,3 +8,4 @@ uint8 space                       # MODAL or ACTUATOR
 uint8 MODAL=0
 uint8 ACTUATOR=1
 float64[] values_m                # modal coefficients [m rms] or actuator strokes [m]
+bool safe_state                   # sent by the RTC in a safe state (loop open): answers no new frame, answers_frame_index repeats
