@@ -97,8 +97,10 @@ def test_modal_noise_covariance_matches_monte_carlo(cal64):
     est = np.array([cal.reconstruct(f) for f in frames])
     var_mc = est.var(axis=0)
     var_model = np.diag(cal.noise_covariance_m2(nph, det.read_noise_e))
-    # 1500 frames: 3.7 % standard error on a variance.
-    np.testing.assert_allclose(var_mc, var_model, rtol=0.12)
+    # 1500 frames: 3.7 % standard error on one variance; 4 sigma per mode (a chance
+    # failure of any of 20 modes ~0.1 %), and the mean of 20 ratios to 2 % (2.4 sigma).
+    np.testing.assert_allclose(var_mc, var_model, rtol=0.15)
+    assert abs(np.mean(var_mc / var_model) - 1) < 0.02
 
 
 def test_calibration_roundtrip_and_plots(cal64, tmp_path):

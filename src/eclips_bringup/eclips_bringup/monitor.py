@@ -47,9 +47,12 @@ class StatusMonitor:
         if telescope is None or dm is None or telescope.state != "finished":
             return False
         now_s = time.monotonic()
-        if dm.frames_processed != self._dm_progress[0]:
-            self._dm_progress = (dm.frames_processed, now_s)
-        return dm.frames_processed >= telescope.frames_processed or now_s - self._dm_progress[1] > settle_s
+        # The DM's last answered frame, not its command count: safe-state commands
+        # (the loop opened while the WFS was silent) answer no new frame.
+        if dm.last_frame_index != self._dm_progress[0]:
+            self._dm_progress = (dm.last_frame_index, now_s)
+        answered_all = dm.frames_processed > 0 and dm.last_frame_index + 1 >= telescope.frames_processed
+        return answered_all or now_s - self._dm_progress[1] > settle_s
 
     def summary(self) -> str:
         """A table of the frame accounting of every node seen."""

@@ -1,6 +1,7 @@
 """What every loop node shares: start-up, telemetry and the process entry point."""
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import time
@@ -15,6 +16,7 @@ from eclips_msgs.msg import LoopStatus
 from .msgconv import stamp_from_seconds
 from .params import Param, ParameterError, declare_parameters
 from .qos import STATUS_QOS, TOPIC_STATUS
+from .scheduler import WallClockScheduler
 from .timing_log import FrameTimeLog
 
 TIME_LOG_DIR = Param("time_log_dir", "", "write per-frame event times to <dir>/<node>.npz when the node "
@@ -45,6 +47,7 @@ class LoopNode(Node):
         self.last_message = ""
         log_dir = declare_parameters(self, [TIME_LOG_DIR])["time_log_dir"]
         self.times = FrameTimeLog(f"{log_dir}/{self.get_name()}.npz" if log_dir else "")
+        self._scheduler = None
         self._status_pub = self.create_publisher(LoopStatus, TOPIC_STATUS, STATUS_QOS)
         self._status_timer = self.create_timer(1.0 / status_rate_hz, self.publish_status)
         self._connect_timer = self.create_timer(0.05, self._check_connected)
@@ -61,6 +64,26 @@ class LoopNode(Node):
             if self.state == "waiting":
                 self.state = "running"
             self.publish_status()
+
+    def call_at(self, time_s: float, action) -> None:
+        """Run ``action()`` at wall-clock ``time_s`` on the node's real-time thread.
+
+        Real-time pacing (telescope frames, DM application) goes through a
+        :class:`WallClockScheduler`, not rclpy timers (cost and dropped ticks, see
+        its module); an action that raises is reported in the status and logged.
+        """
+        if self._scheduler is None:
+            self._scheduler = WallClockScheduler(on_error=self._on_scheduled_error, name=f"{self.get_name()}-rt")
+        self._scheduler.call_at(time_s, action)
+
+    def _on_scheduled_error(self, error: Exception) -> None:
+        self.last_message = f"real-time action failed: {type(error).__name__}: {error}"
+        self.get_logger().error(self.last_message, throttle_duration_sec=1.0)
+
+    def destroy_node(self):
+        if self._scheduler is not None:
+            self._scheduler.stop()
+        return super().destroy_node()
 
     def count_processed(self, frame_index: int, started_s: float) -> None:
         busy_s = time.perf_counter() - started_s
@@ -112,7 +135,8 @@ def run_node(node_class, args=None) -> int:
     """Process entry point: init, build the node, spin until SIGINT/SIGTERM, clean up.
 
     A :class:`ParameterError` at construction exits with status 2 and the message
-    naming the parameter, before any topic is touched.
+    naming the parameter, before any topic is touched. A clean stop ends the
+    process (status 0) without returning.
 
     rclpy's own signal handling is off: the EventsExecutor spins in C++ and neither
     notices a context shut down by the handler nor survives ``shutdown()`` from
@@ -145,4 +169,9 @@ def run_node(node_class, args=None) -> int:
         executor.remove_node(node)
         node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    # Everything that must outlive the node (bag, time log, last status) is done:
+    # skip the interpreter's final garbage collection, which took seconds in nodes
+    # that had run a 1 kHz loop (seen in py-spy at exit) and got them killed at stop.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)

@@ -5,9 +5,11 @@ or a rosbag2 bag of OpdFrame messages.
 
 Timing:
 
-- ``realtime``: a wall-clock timer at ``rate_hz``; frames are stamped with the
-  wall clock. A tick that comes more than half a period late is counted in
-  ``frames_late`` (the frame is still published: the series never skips).
+- ``realtime``: frame k's exposure ends at t0 + (k + 1) / rate_hz on the wall
+  clock (a camera's own clock) and is published then by the node's real-time
+  thread (LoopNode.call_at), stamped with that time. A frame published more
+  than half a period after its exposure end is counted in ``frames_late`` (it
+  is still published: the series never skips, as a camera's readout buffer).
 - ``lockstep``: simulated time. Frame k is stamped (k + 1) / rate_hz, the end of
   its exposure, and published as
   soon as the loop has answered frame k - 1 - ``lockstep_lookahead_frames`` (a
@@ -68,11 +70,13 @@ class TelescopeNode(LoopNode):
         self.frame_index = 0
         self.last_answered = -1
         self.pub = self.create_publisher(OpdFrame, TOPIC_OPD, LOOP_QOS)
-        self.t0_s = None
         self.started = False
         self.peer_states = {}
         self.create_subscription(LoopStatus, TOPIC_STATUS, self.on_status, STATUS_QOS)
-        self.create_subscription(DmSurface, TOPIC_DM_SURFACE, self.on_answer, LOOP_QOS)
+        if self.p["timing"] == "lockstep":
+            # Only lockstep paces on the answers; in real time a second reader of the
+            # DM frames would only cost the DM and this node a copy each frame.
+            self.create_subscription(DmSurface, TOPIC_DM_SURFACE, self.on_answer, LOOP_QOS)
         # Frame 0 waits until the loop (and the recorder) are connected: frames
         # published before would be lost to them.
         self.timer = self.create_timer(0.05, self.start)
@@ -130,16 +134,20 @@ class TelescopeNode(LoopNode):
         self.frame_index += 1
 
     def tick(self) -> None:
+        """Publish the frame whose exposure has just ended and book the next one."""
         if self._finished():
-            self.timer.cancel()
             self.state = "finished"
             return
-        now_s = time.time()
-        if self.t0_s is None:
-            self.t0_s = now_s - self.frame_index * self.period_s
-        if now_s - (self.t0_s + self.frame_index * self.period_s) > 0.5 * self.period_s:
+        exposure_end_s = self._exposure_end_s(self.frame_index)
+        if time.time() - exposure_end_s > 0.5 * self.period_s:
             self.frames_late += 1
-        self.publish_frame(now_s)
+        self.publish_frame(exposure_end_s)
+        self.call_at(self._exposure_end_s(self.frame_index), self.tick)
+
+    def _exposure_end_s(self, k: int) -> float:
+        # From t0 each time: adding periods would accumulate rounding (0.24 us per
+        # addition at today's epoch seconds).
+        return self.t0_s + (k + 1) * self.period_s
 
     def start(self) -> None:
         if self.pub.get_subscription_count() < self.p["min_subscribers"]:
@@ -149,7 +157,8 @@ class TelescopeNode(LoopNode):
         self.timer.cancel()
         self.started = True
         if self.p["timing"] == "realtime":
-            self.timer = self.create_timer(self.period_s, self.tick)
+            self.t0_s = time.time()
+            self.call_at(self._exposure_end_s(self.frame_index), self.tick)
         else:
             self.publish_allowed()
 
@@ -162,7 +171,7 @@ class TelescopeNode(LoopNode):
 
     def on_answer(self, msg: DmSurface) -> None:
         self.last_answered = max(self.last_answered, msg.answers_frame_index)
-        if self.p["timing"] == "lockstep" and self.started:
+        if self.started:
             self.publish_allowed()
 
     def publish_allowed(self) -> None:

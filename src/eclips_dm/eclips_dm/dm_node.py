@@ -5,15 +5,14 @@ t_e + delay_frames / rate_hz and is held until the next one (zero-order hold).
 
 - ``lockstep``: time is simulated: the surface is published at once, stamped with
   that application time; the WFS weights it into the exposures it overlaps.
-- ``realtime``: commands wait in a queue and a timer applies each at its
-  wall-clock time; a command that arrives after its application time is applied
-  at once (after any earlier one still queued) and counted late if more than
-  half a frame late.
+- ``realtime``: each command is applied at its wall-clock time by the node's
+  real-time thread (LoopNode.call_at), in time order; a command that arrives
+  after its application time is applied at once (after any earlier one still
+  due) and counted late if more than half a frame late.
 """
 from __future__ import annotations
 
 import time
-from collections import deque
 
 from eclips_common.msgconv import from_float64_field, stamp_from_seconds, to_float64_field
 from eclips_common.node import LoopNode, run_node
@@ -26,9 +25,6 @@ from eclips_msgs.msg import DmCommand, DmSurface
 
 from .dm import DeformableMirror, ModalDm
 from .driver import DmDriver
-
-# A one-shot timer may fire a little before its time; within this, the command is due.
-TIMER_EARLY_S = 2e-4
 
 PARAMS = [
     RATE_HZ,
@@ -49,7 +45,6 @@ class DmNode(LoopNode):
         self.driver, self.basis_id = self._build_driver()
         self.pupil_id = f"luvoir_a_{self.p['grid_size_px']}px"
         self.period_s = 1.0 / self.p["rate_hz"]
-        self.queue = deque()
         self.last_answered = -1
         self.pub = self.create_publisher(DmSurface, TOPIC_DM_SURFACE, LOOP_QOS)
         self.outputs = [self.pub]
@@ -90,35 +85,15 @@ class DmNode(LoopNode):
         if self.p["timing"] == "lockstep":
             self.publish_surface(msg, opd_m, clipped, apply_s)
         else:
-            self.queue.append((apply_s, msg, opd_m, clipped))
-            wait_s = apply_s - time.time()
-            if wait_s > 0:
-                self.schedule(wait_s, self.apply_due)
-            else:
-                self.apply_due()
+            self.call_at(apply_s, lambda: self.apply_now(apply_s, msg, opd_m, clipped))
         self.count_processed(msg.answers_frame_index, started)
 
-    def apply_due(self) -> None:
-        """Apply, in command order, every queued command whose time has come; wait for the next.
-
-        A command that arrives after its application time is applied at once (and
-        counted late), but never before a command that precedes it.
-        """
+    def apply_now(self, apply_s: float, msg: DmCommand, opd_m, clipped: int) -> None:
+        """Apply a command whose time has come (real time), counting it late if it is."""
         now_s = time.time()
-        while self.queue and self.queue[0][0] <= now_s + TIMER_EARLY_S:
-            apply_s, msg, opd_m, clipped = self.queue.popleft()
-            if now_s - apply_s > 0.5 * self.period_s:
-                self.frames_late += 1
-            self.publish_surface(msg, opd_m, clipped, now_s)
-            now_s = time.time()
-
-    def schedule(self, wait_s: float, action) -> None:
-        """Run ``action`` once, ``wait_s`` from now."""
-        def fire():
-            timer.cancel()
-            self.destroy_timer(timer)
-            action()
-        timer = self.create_timer(wait_s, fire)
+        if now_s - apply_s > 0.5 * self.period_s:
+            self.frames_late += 1
+        self.publish_surface(msg, opd_m, clipped, now_s)
 
     def publish_surface(self, command: DmCommand, opd_m, clipped: int, applied_s: float) -> None:
         out = DmSurface(command_frame_index=command.frame_index,

@@ -7,6 +7,13 @@ camera pixel reads 1, then scaled by ``PhotonBudget.photons_per_pixel``
 Poisson photon noise plus Gaussian read noise (1 e- rms by default), drawn
 from a caller's ``numpy.random.Generator``; images are in electrons
 (quantum efficiency folded into the budget's throughput).
+
+Pixels whose mean is at least ``GAUSSIAN_PHOTON_THRESHOLD_E`` draw their photon
+noise from the normal distribution of the same mean and variance: there
+the Poisson law's skewness, 1/sqrt(mean), is below 1 %, and the normal draw is
+ten times faster (numpy's Poisson sampler costs about 0.1 us a pixel, 0.4 ms
+for a 64x64 frame: 40 % of a 1 kHz frame budget). Bright pixels are therefore
+not whole numbers of electrons; the mean and variance are exact.
 """
 from __future__ import annotations
 
@@ -15,6 +22,7 @@ import numpy as np
 from eclips_wfs.photometry import PhotonBudget
 
 SUPPORTED_PIXELS_ACROSS = (8, 16, 32, 64, 128)
+GAUSSIAN_PHOTON_THRESHOLD_E = 1e4
 
 
 def bin_image(image, pixels_across: int) -> np.ndarray:
@@ -106,7 +114,15 @@ class ZwfsDetector:
         """Poisson photon noise and Gaussian read noise on a mean image (any shape)."""
         if not isinstance(rng, np.random.Generator):
             raise ValueError("rng must be a numpy.random.Generator")
-        noisy = rng.poisson(np.asarray(mean_e, dtype=float)).astype(float)
-        if self.read_noise_e > 0:
-            noisy += rng.normal(0.0, self.read_noise_e, size=noisy.shape)
+        mean_e = np.asarray(mean_e, dtype=float)
+        if np.any(mean_e < 0):
+            raise ValueError("mean_e must be >= 0")
+        bright = mean_e >= GAUSSIAN_PHOTON_THRESHOLD_E
+        # One normal draw per pixel carries the read noise and, for a bright pixel,
+        # its photon noise too (the sum of two normal variables); dark pixels
+        # (outside the pupil) have no photon noise to draw.
+        sigma_e = np.sqrt(np.where(bright, mean_e, 0.0) + self.read_noise_e ** 2)
+        noisy = np.where(bright, mean_e, 0.0) + sigma_e * rng.standard_normal(mean_e.shape)
+        dim = (mean_e > 0) & ~bright
+        noisy[dim] += rng.poisson(mean_e[dim])
         return noisy

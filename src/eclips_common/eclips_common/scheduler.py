@@ -1,0 +1,78 @@
+"""Actions at wall-clock times, on a thread of their own.
+
+rclpy timers are too costly to pace a 1 kHz loop on two cores: with the
+EventsExecutor a periodic 1 kHz timer costs about 80 us of CPU a tick and a
+one-shot timer (create, fire, destroy) about 200 us (measured here), and under
+load a periodic timer drops ticks. A sleeping thread costs a wake-up. Actions
+run on that thread, one at a time, in time order; rclpy publishers may be used
+from it (publishing is thread-safe), the node's executor keeps the callbacks.
+"""
+from __future__ import annotations
+
+import heapq
+import itertools
+import threading
+import time
+from typing import Callable
+
+
+class WallClockScheduler:
+    """Run callables at given ``time.time()`` instants, in order, on one thread.
+
+    Parameters
+    ----------
+    on_error : callable(Exception), optional
+        Called (on the scheduler thread) with any exception an action raises;
+        the scheduler goes on with the next action. Default: re-raise, which
+        ends the thread.
+    name : str
+        Thread name (shows in profilers).
+    """
+
+    def __init__(self, on_error: Callable[[Exception], None] | None = None, name: str = "wall-clock"):
+        self._on_error = on_error
+        self._heap: list = []
+        self._order = itertools.count()
+        self._wake = threading.Condition()
+        self._stopped = False
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def call_at(self, time_s: float, action: Callable[[], None]) -> None:
+        """Run ``action()`` at wall-clock ``time_s`` (at once if it has passed)."""
+        with self._wake:
+            heapq.heappush(self._heap, (time_s, next(self._order), action))
+            self._wake.notify()
+
+    def pending(self) -> int:
+        with self._wake:
+            return len(self._heap)
+
+    def stop(self, timeout_s: float = 1.0) -> None:
+        """Stop after the running action; actions not yet due are dropped."""
+        with self._wake:
+            self._stopped = True
+            self._wake.notify()
+        if threading.current_thread() is not self._thread:
+            self._thread.join(timeout_s)
+
+    def _run(self) -> None:
+        while True:
+            with self._wake:
+                while not self._stopped:
+                    if not self._heap:
+                        self._wake.wait()
+                        continue
+                    wait_s = self._heap[0][0] - time.time()
+                    if wait_s <= 0:
+                        break
+                    self._wake.wait(wait_s)
+                if self._stopped:
+                    return
+                _, _, action = heapq.heappop(self._heap)
+            try:
+                action()
+            except Exception as error:  # reported, and the loop goes on with the next action
+                if self._on_error is None:
+                    raise
+                self._on_error(error)
