@@ -1,0 +1,355 @@
+"""Statistics of the loop benchmark, computed from per-frame event times.
+
+Pure functions (numpy only, no ROS): they take the time logs the nodes write
+(``eclips_common.timing_log.load_time_log``: ``{event: (frame_index, time_s)}``),
+keyed by node name, and return plain dicts ready for JSON. ``bench_loop.py``
+runs the loop and prints them; ``tests/test_bench_loop.py`` checks them on
+synthetic logs.
+
+Counting conventions:
+
+- latency and period statistics cover the steady state: the frames whose
+  exposure ended at least ``warmup_s`` after the first one (the first frames
+  pay one-time costs: first allocation of every message, cold caches);
+- lost, late and not-ready frames are counted over the whole run: a frame lost
+  at start-up is lost too.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: The loop's node names, in chain order.
+LOOP_NODE_NAMES = ("telescope", "wfs", "rtc", "dm")
+
+
+@dataclass(frozen=True)
+class Hop:
+    """One measured interval of a frame: from one node event to another.
+
+    ``payload`` names the message a transport hop carries (``"opd"``, ``"image"``,
+    ``"command"``, ``"surface"``), so that it can be compared with the raw
+    transport baseline of the same size; ``None`` for hops that are not transport.
+    """
+
+    key: str
+    label: str
+    start: tuple[str, str]
+    end: tuple[str, str]
+    payload: str | None = None
+
+
+#: Every hop of a frame, in the order the frame goes through them.
+LOOP_HOPS = (
+    Hop("telescope_publish", "telescope: exposure end -> OPD published",
+        ("telescope", "exposure_end"), ("telescope", "published")),
+    Hop("opd_transport", "OPD transport: telescope -> WFS",
+        ("telescope", "published"), ("wfs", "received"), "opd"),
+    Hop("wfs_compute", "WFS: OPD received -> image published",
+        ("wfs", "received"), ("wfs", "published")),
+    Hop("image_transport", "image transport: WFS -> RTC",
+        ("wfs", "published"), ("rtc", "received"), "image"),
+    Hop("rtc_compute", "RTC: image received -> command published",
+        ("rtc", "received"), ("rtc", "published")),
+    Hop("command_transport", "command transport: RTC -> DM",
+        ("rtc", "published"), ("dm", "received"), "command"),
+    Hop("end_to_end_ready", "end to end: exposure end -> command at DM",
+        ("telescope", "exposure_end"), ("dm", "received")),
+    Hop("dm_lateness", "DM: due -> applied (lateness)",
+        ("dm", "due"), ("dm", "applied")),
+    Hop("end_to_end_applied", "end to end: exposure end -> DM applied",
+        ("telescope", "exposure_end"), ("dm", "applied")),
+    Hop("surface_transport", "surface transport: DM -> WFS",
+        ("dm", "applied"), ("wfs", "dm_received"), "surface"),
+)
+
+#: Statistics compared with the baseline, as (key in a stats dict, printed name).
+RATIO_STATS = (("p50_ms", "p50"), ("p99_ms", "p99"), ("p999_ms", "p99.9"), ("max_ms", "max"))
+
+
+def first_times(frames, times_s) -> tuple[np.ndarray, np.ndarray]:
+    """Sorted unique frame indices and the time of each one's first occurrence.
+
+    A node marks a frame on arrival, before it rejects a duplicate: the first
+    mark is the one the frame's processing followed.
+    """
+    frames = np.asarray(frames, dtype=np.int64)
+    unique, first = np.unique(frames, return_index=True)
+    return unique, np.asarray(times_s, dtype=np.float64)[first]
+
+
+def event(logs: dict, node: str, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(frames, times_s)`` of one node event (first occurrences); empty if never marked."""
+    frames, times_s = logs.get(node, {}).get(name, (np.zeros(0, np.int64), np.zeros(0)))
+    return first_times(frames, times_s)
+
+
+def delays_s(start, end, frames=None) -> tuple[np.ndarray, np.ndarray]:
+    """Frames present at both events (and in ``frames`` if given), and end - start for each.
+
+    Parameters
+    ----------
+    start, end : tuple of arrays
+        ``(frames, times_s)`` of the two events, as :func:`first_times` returns.
+    frames : array, optional
+        Keep only these frame indices (the steady-state window).
+    """
+    common, i_start, i_end = np.intersect1d(start[0], end[0], assume_unique=True, return_indices=True)
+    delay = end[1][i_end] - start[1][i_start]
+    if frames is not None:
+        keep = np.isin(common, frames)
+        common, delay = common[keep], delay[keep]
+    return common, delay
+
+
+def latency_stats(values_s) -> dict:
+    """Count, mean and p50 / p99 / p99.9 / max of delays, in milliseconds (None when empty)."""
+    values_s = np.asarray(values_s, dtype=np.float64)
+    if values_s.size == 0:
+        return {"count": 0, "mean_ms": None, "p50_ms": None, "p99_ms": None, "p999_ms": None, "max_ms": None}
+    p50, p99, p999 = np.percentile(values_s, [50.0, 99.0, 99.9]) * 1e3
+    return {"count": int(values_s.size), "mean_ms": float(values_s.mean() * 1e3), "p50_ms": float(p50),
+            "p99_ms": float(p99), "p999_ms": float(p999), "max_ms": float(values_s.max() * 1e3)}
+
+
+def steady_frames(logs: dict, warmup_s: float) -> np.ndarray:
+    """Telescope frames whose exposure ended ``warmup_s`` or more after the first one's."""
+    frames, exposure_end_s = event(logs, "telescope", "exposure_end")
+    if frames.size == 0:
+        return frames
+    return frames[exposure_end_s >= exposure_end_s.min() + warmup_s]
+
+
+def frame_period_jitter(logs: dict, rate_hz: float, warmup_s: float) -> dict:
+    """Statistics of the telescope's frame period (diff of consecutive exposure ends).
+
+    ``ticks_late`` counts exposure ends more than half a period after their slot
+    on the ideal grid started at frame 0 (the telescope's own ``frames_late``);
+    ``achieved_rate_hz`` is the mean rate over the whole run.
+    """
+    period_s = 1.0 / rate_hz
+    frames, end_s = event(logs, "telescope", "exposure_end")
+    out = {"nominal_period_ms": period_s * 1e3, "achieved_rate_hz": None, "ticks_late": 0,
+           "mean_period_ms": None, "std_ms": None, "p99_abs_deviation_ms": None, "max_abs_deviation_ms": None}
+    if frames.size < 2:
+        return out
+    out["achieved_rate_hz"] = float((frames[-1] - frames[0]) / (end_s[-1] - end_s[0]))
+    slot_s = end_s[0] + (frames - frames[0]) * period_s
+    out["ticks_late"] = int(np.count_nonzero(end_s - slot_s > 0.5 * period_s))
+    steady = end_s >= end_s[0] + warmup_s
+    # A period is only defined between consecutive frames (the telescope never skips one).
+    consecutive = (np.diff(frames) == 1) & steady[1:]
+    periods_s = np.diff(end_s)[consecutive]
+    if periods_s.size:
+        deviation_s = np.abs(periods_s - period_s)
+        out.update(mean_period_ms=float(periods_s.mean() * 1e3), std_ms=float(periods_s.std() * 1e3),
+                   p99_abs_deviation_ms=float(np.percentile(deviation_s, 99.0) * 1e3),
+                   max_abs_deviation_ms=float(deviation_s.max() * 1e3))
+    return out
+
+
+def frame_accounting(logs: dict, rate_hz: float, delay_frames: float) -> dict:
+    """Lost, late and not-ready-in-time frames over the whole run.
+
+    - ``lost``: telescope frames the DM never applied, up to the last frame it
+      applied; those after it (``unanswered_at_stop``) were in flight when the
+      run stopped.
+    - ``missing_at``: of the same frames, how many never reached each stage (the
+      first stage with a gap is where frames were lost).
+    - ``late``: applied more than half a frame after the due time (as the DM counts).
+    - ``not_ready_in_time``: the command reached the DM ``delay_frames`` or more
+      after the exposure end, i.e. after it was due.
+    """
+    period_s = 1.0 / rate_hz
+    published = event(logs, "telescope", "exposure_end")
+    applied = event(logs, "dm", "applied")
+    last_applied = int(applied[0].max()) if applied[0].size else -1
+    answerable = published[0][published[0] <= last_applied]
+    stages = {"wfs": ("wfs", "received"), "rtc": ("rtc", "received"), "dm": ("dm", "received"),
+              "applied": ("dm", "applied")}
+    missing_at = {stage: int(np.count_nonzero(~np.isin(answerable, event(logs, *ev)[0])))
+                  for stage, ev in stages.items()}
+    _, lateness_s = delays_s(event(logs, "dm", "due"), applied)
+    _, ready_s = delays_s(published, event(logs, "dm", "received"))
+    late = int(np.count_nonzero(lateness_s > 0.5 * period_s))
+    return {"published": int(published[0].size), "applied": int(applied[0].size),
+            "lost": missing_at["applied"],
+            "unanswered_at_stop": int(np.count_nonzero(published[0] > last_applied)),
+            "missing_at": missing_at, "late": late,
+            "late_fraction": late / max(int(applied[0].size), 1),
+            "not_ready_in_time": int(np.count_nonzero(ready_s >= delay_frames * period_s))}
+
+
+def loop_statistics(logs: dict, rate_hz: float, delay_frames: float, warmup_s: float) -> dict:
+    """Every figure of one loop run: hop latencies, frame period, frame accounting.
+
+    ``end_to_end_ready_frames`` is the exposure end -> command at DM latency in
+    frames: below ``delay_frames`` the command is applied on time; the target is
+    p99 under one frame.
+    """
+    period_s = 1.0 / rate_hz
+    window = steady_frames(logs, warmup_s)
+    hops = {}
+    for hop in LOOP_HOPS:
+        _, values_s = delays_s(event(logs, *hop.start), event(logs, *hop.end), window)
+        hops[hop.key] = latency_stats(values_s)
+    ready = hops["end_to_end_ready"]
+    ready_frames = {key.replace("_ms", ""): (value * 1e-3 / period_s if value is not None else None)
+                    for key, value in ready.items() if key.endswith("_ms")}
+    frames, end_s = event(logs, "telescope", "exposure_end")
+    steady_end_s = end_s[np.isin(frames, window)]
+    return {
+        "rate_hz": rate_hz, "delay_frames": delay_frames, "warmup_s": warmup_s,
+        "window": {"frames": int(window.size),
+                   "start_s": float(steady_end_s.min()) if steady_end_s.size else None,
+                   "end_s": float(steady_end_s.max()) if steady_end_s.size else None},
+        "hops": hops,
+        "end_to_end_ready_frames": ready_frames,
+        "p99_under_one_frame": ready_frames["p99"] is not None and ready_frames["p99"] < 1.0,
+        "jitter": frame_period_jitter(logs, rate_hz, warmup_s),
+        "frames": frame_accounting(logs, rate_hz, delay_frames),
+    }
+
+
+def baseline_statistics(ping_log: dict, pong_log: dict, payload_doubles, warmup_s: float) -> dict:
+    """One-way latency of the ping-pong baseline, per payload size.
+
+    The logs hold, for a payload of n doubles, ``ping_<n>_published`` (ping, after
+    ``publish`` returned), ``ping_<n>_received`` (pong, on arrival) and
+    ``pong_<n>_received`` (ping, the answer back). One way is pong arrival -
+    ping publish, both on this machine's wall clock; messages published in the
+    first ``warmup_s`` of a size are left out, as the loop's first frames are.
+    """
+    logs = {"ping": ping_log, "pong": pong_log}
+    out = {}
+    for n in payload_doubles:
+        published = event(logs, "ping", f"ping_{n}_published")
+        steady = published[0][published[1] >= published[1].min() + warmup_s] if published[0].size else published[0]
+        received_frames, one_way_s = delays_s(published, event(logs, "pong", f"ping_{n}_received"), steady)
+        _, round_trip_s = delays_s(published, event(logs, "ping", f"pong_{n}_received"), steady)
+        out[int(n)] = {"payload_doubles": int(n), "sent": int(steady.size),
+                       "lost": int(steady.size - received_frames.size),
+                       "one_way": latency_stats(one_way_s), "round_trip": latency_stats(round_trip_s)}
+    return out
+
+
+def ratios_to_baseline(stats: dict, baseline: dict) -> dict:
+    """``stats / baseline`` for p50, p99, p99.9 and max (None where either is missing or zero)."""
+    out = {}
+    for key, _ in RATIO_STATS:
+        value, base = stats.get(key), baseline.get(key)
+        out[key.replace("_ms", "")] = value / base if value is not None and base else None
+    return out
+
+
+def summed_baseline(baselines) -> dict:
+    """The statistic-by-statistic sum of several baselines (the transport floor of a chain of hops)."""
+    out = {}
+    for key, _ in RATIO_STATS:
+        values = [b.get(key) for b in baselines]
+        out[key] = sum(values) if values and all(v is not None for v in values) else None
+    return out
+
+
+def cpu_shares(sample_times_s, cpu_s: dict, start_s: float, end_s: float) -> dict:
+    """Mean CPU use of each process over ``[start_s, end_s]``, in cores (1.0 = one core busy).
+
+    Parameters
+    ----------
+    sample_times_s : array
+        Wall-clock times of the samples, increasing.
+    cpu_s : dict
+        ``{name: cumulative CPU seconds at each sample}``.
+    start_s, end_s : float
+        The window; it is measured between the first and the last sample inside it.
+
+    Returns
+    -------
+    dict
+        ``{name: share or None}`` (None when fewer than two samples fall inside),
+        and ``window_s``, the time actually measured.
+    """
+    t = np.asarray(sample_times_s, dtype=np.float64)
+    inside = np.flatnonzero((t >= start_s) & (t <= end_s))
+    if inside.size < 2:
+        return {**{name: None for name in cpu_s}, "window_s": None}
+    i0, i1 = inside[0], inside[-1]
+    span_s = t[i1] - t[i0]
+    return {**{name: float((np.asarray(v)[i1] - np.asarray(v)[i0]) / span_s) for name, v in cpu_s.items()},
+            "window_s": float(span_s)}
+
+
+def sustained(stats: dict, node_lost: int, completed: bool, rate_tolerance: float = 0.01) -> tuple[bool, str]:
+    """Whether a run held its rate: no lost frame and the telescope kept the nominal rate.
+
+    Parameters
+    ----------
+    stats : dict
+        :func:`loop_statistics` of the run.
+    node_lost : int
+        Sum of the nodes' own ``frames_lost`` counters.
+    completed : bool
+        Every node ran to the end and stopped cleanly.
+    rate_tolerance : float
+        Relative shortfall of the achieved frame rate still accepted: an overloaded
+        telescope timer skips ticks, which loses no frame but does not hold the rate.
+
+    Returns
+    -------
+    (bool, str)
+        The verdict and, when it fails, why.
+    """
+    frames, achieved_hz = stats["frames"], stats["jitter"]["achieved_rate_hz"]
+    reasons = []
+    if not completed:
+        reasons.append("run did not complete")
+    if frames["lost"] or frames["unanswered_at_stop"]:
+        reasons.append(f"{frames['lost']} lost, {frames['unanswered_at_stop']} unanswered at stop")
+    if node_lost:
+        reasons.append(f"nodes counted {node_lost} lost")
+    if achieved_hz is None:
+        reasons.append("fewer than two frames")
+    elif achieved_hz < (1.0 - rate_tolerance) * stats["rate_hz"]:
+        reasons.append(f"telescope achieved {achieved_hz:.1f} Hz")
+    return not reasons, "; ".join(reasons)
+
+
+def search_max_rate(passes, start_hz: float, min_hz: float, max_hz: float, tolerance: float):
+    """Highest rate at which ``passes(rate_hz)`` holds: doubling (or halving), then bisection.
+
+    From ``start_hz`` the rate doubles while runs pass (halves while they fail),
+    capped to ``[min_hz, max_hz]``; then the interval between the highest pass and
+    the lowest failure is bisected until it is narrower than ``tolerance`` times
+    the pass. Rates are whole hertz.
+
+    Returns
+    -------
+    (float or None, list of (rate_hz, passed))
+        The highest rate that passed (None if even ``min_hz`` failed) and every try in order.
+    """
+    tries = []
+
+    def attempt(rate_hz: float) -> bool:
+        ok = bool(passes(rate_hz))
+        tries.append((rate_hz, ok))
+        return ok
+
+    rate_hz = float(round(min(max(start_hz, min_hz), max_hz)))
+    low, high = (rate_hz, None) if attempt(rate_hz) else (None, rate_hz)
+    while high is None:
+        step_hz = float(round(min(low * 2.0, max_hz)))
+        if step_hz <= low:
+            return low, tries
+        low, high = (step_hz, None) if attempt(step_hz) else (low, step_hz)
+    while low is None:
+        step_hz = float(round(max(high / 2.0, min_hz)))
+        if step_hz >= high:
+            return None, tries
+        low, high = (step_hz, high) if attempt(step_hz) else (None, step_hz)
+    while high - low > tolerance * low:
+        mid_hz = float(round((low + high) / 2.0))
+        if mid_hz in (low, high):
+            break
+        low, high = (mid_hz, high) if attempt(mid_hz) else (low, mid_hz)
+    return low, tries

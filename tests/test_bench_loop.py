@@ -1,0 +1,219 @@
+"""The statistics of the loop benchmark (benchmarks/loop_stats.py) on synthetic time logs with known answers."""
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "loop_stats.py"
+_SPEC = importlib.util.spec_from_file_location("loop_stats", _PATH)
+loop_stats = importlib.util.module_from_spec(_SPEC)
+# Registered before it runs: its dataclass looks its own module up by name.
+sys.modules["loop_stats"] = loop_stats
+_SPEC.loader.exec_module(loop_stats)
+
+RATE_HZ = 1000.0
+PERIOD_S = 1.0 / RATE_HZ
+DELAY_FRAMES = 1.5
+# Constant per-hop delays of the synthetic loop [s].
+DELAYS_S = {"telescope_publish": 50e-6, "opd_transport": 300e-6, "wfs_compute": 200e-6,
+            "image_transport": 150e-6, "rtc_compute": 100e-6, "command_transport": 120e-6,
+            "dm_lateness": 80e-6, "surface_transport": 250e-6}
+# A wall-clock epoch, as time.time() gives: its doubles resolve 0.24 us, hence 1 us tolerances.
+T0_S = 1.8e9
+
+
+def synthetic_logs(num_frames=2000, lost=(), late=(), tail=0, duplicated=()):
+    """Time logs of a loop whose every hop takes DELAYS_S.
+
+    ``lost`` frames never reach the WFS; ``late`` frames are applied 0.7 frame
+    after due; the last ``tail`` frames are published but never answered;
+    ``duplicated`` frames reach the DM twice (a safe-state command), the second
+    time 5 frames later.
+    """
+    d = DELAYS_S
+    k = np.arange(num_frames)
+    end_s = T0_S + (k + 1) * PERIOD_S
+    published_s = end_s + d["telescope_publish"]
+    at_wfs = ~np.isin(k, list(lost)) & (k < num_frames - tail)
+    wfs_in = published_s + d["opd_transport"]
+    wfs_out = wfs_in + d["wfs_compute"]
+    rtc_in = wfs_out + d["image_transport"]
+    rtc_out = rtc_in + d["rtc_compute"]
+    dm_in = rtc_out + d["command_transport"]
+    due_s = end_s + DELAY_FRAMES * PERIOD_S
+    applied_s = due_s + np.where(np.isin(k, list(late)), 0.7 * PERIOD_S, d["dm_lateness"])
+    surface_s = applied_s + d["surface_transport"]
+    kk = k[at_wfs]
+    dup = np.asarray(sorted(duplicated), dtype=np.int64)
+
+    def at(times_s, extra_s=None):
+        frames, times = kk, times_s[at_wfs]
+        if extra_s is not None and dup.size:
+            frames, times = np.concatenate([frames, dup]), np.concatenate([times, extra_s[dup] + 5 * PERIOD_S])
+        return frames, times
+
+    return {
+        "telescope": {"exposure_end": (k, end_s), "published": (k, published_s)},
+        "wfs": {"received": at(wfs_in), "published": at(wfs_out), "dm_received": at(surface_s, surface_s)},
+        "rtc": {"received": at(rtc_in), "published": at(rtc_out)},
+        "dm": {"received": at(dm_in, dm_in), "due": at(due_s, due_s), "applied": at(applied_s, applied_s)},
+    }
+
+
+def test_latency_stats_percentiles_of_a_known_distribution():
+    stats = loop_stats.latency_stats(np.arange(1, 1001) * 1e-3)
+    assert stats["count"] == 1000
+    assert stats["p50_ms"] == pytest.approx(500.5)
+    assert stats["p99_ms"] == pytest.approx(990.01)
+    assert stats["p999_ms"] == pytest.approx(999.001)
+    assert stats["max_ms"] == pytest.approx(1000.0)
+    assert loop_stats.latency_stats([])["p50_ms"] is None
+
+
+def test_constant_delays_give_every_hop_its_delay_and_the_end_to_end_sum():
+    stats = loop_stats.loop_statistics(synthetic_logs(), RATE_HZ, DELAY_FRAMES, warmup_s=0.5)
+    assert stats["window"]["frames"] == 1500   # frames 500..1999: 0.5 s after the first exposure end
+    for key, delay_s in DELAYS_S.items():
+        hop = stats["hops"][key]
+        assert hop["count"] == 1500, key
+        for stat in ("p50_ms", "p99_ms", "p999_ms", "max_ms"):
+            assert hop[stat] == pytest.approx(delay_s * 1e3, abs=1e-3), (key, stat)
+    ready_s = sum(DELAYS_S[k] for k in ("telescope_publish", "opd_transport", "wfs_compute", "image_transport",
+                                        "rtc_compute", "command_transport"))
+    assert stats["hops"]["end_to_end_ready"]["p99_ms"] == pytest.approx(ready_s * 1e3, abs=1e-3)
+    assert stats["end_to_end_ready_frames"]["p99"] == pytest.approx(ready_s / PERIOD_S, abs=1e-3)
+    assert stats["p99_under_one_frame"]
+    applied_s = DELAY_FRAMES * PERIOD_S + DELAYS_S["dm_lateness"]
+    assert stats["hops"]["end_to_end_applied"]["max_ms"] == pytest.approx(applied_s * 1e3, abs=1e-3)
+    frames = stats["frames"]
+    assert (frames["published"], frames["lost"], frames["late"], frames["unanswered_at_stop"]) == (2000, 0, 0, 0)
+    assert frames["not_ready_in_time"] == 0
+
+
+def test_a_missing_frame_is_lost_where_it_went_missing_and_the_tail_is_not():
+    logs = synthetic_logs(lost=(700, 701), tail=3)
+    frames = loop_stats.frame_accounting(logs, RATE_HZ, DELAY_FRAMES)
+    assert frames["lost"] == 2
+    assert frames["unanswered_at_stop"] == 3
+    assert frames["missing_at"] == {"wfs": 2, "rtc": 2, "dm": 2, "applied": 2}
+    # A frame that reached the DM but was never applied is lost at the last stage only.
+    dm_frames, dm_times = logs["dm"]["applied"]
+    logs["dm"]["applied"] = (dm_frames[dm_frames != 900], dm_times[dm_frames != 900])
+    frames = loop_stats.frame_accounting(logs, RATE_HZ, DELAY_FRAMES)
+    assert frames["lost"] == 3
+    assert frames["missing_at"] == {"wfs": 2, "rtc": 2, "dm": 2, "applied": 3}
+    # The lost frames are simply absent from the hop statistics.
+    stats = loop_stats.loop_statistics(logs, RATE_HZ, DELAY_FRAMES, warmup_s=0.0)
+    assert stats["hops"]["opd_transport"]["count"] == 2000 - 2 - 3
+
+
+def test_a_frame_applied_more_than_half_a_frame_after_due_is_late():
+    frames = loop_stats.frame_accounting(synthetic_logs(late=(10, 1200)), RATE_HZ, DELAY_FRAMES)
+    assert frames["late"] == 2
+    assert frames["late_fraction"] == pytest.approx(2 / 2000)
+    assert frames["lost"] == 0
+
+
+def test_a_command_reaching_the_dm_after_its_due_time_is_not_ready_in_time():
+    logs = synthetic_logs()
+    dm_frames, dm_in = logs["dm"]["received"]
+    dm_in = dm_in.copy()
+    dm_in[dm_frames == 42] = T0_S + 43 * PERIOD_S + DELAY_FRAMES * PERIOD_S + 1e-6
+    logs["dm"]["received"] = (dm_frames, dm_in)
+    frames = loop_stats.frame_accounting(logs, RATE_HZ, DELAY_FRAMES)
+    assert frames["not_ready_in_time"] == 1
+
+
+def test_the_first_mark_of_a_frame_counts_when_it_repeats():
+    clean = loop_stats.loop_statistics(synthetic_logs(), RATE_HZ, DELAY_FRAMES, warmup_s=0.0)
+    repeated = loop_stats.loop_statistics(synthetic_logs(duplicated=(100, 1500)), RATE_HZ, DELAY_FRAMES, 0.0)
+    assert repeated["hops"] == clean["hops"]
+    assert repeated["frames"] == clean["frames"]
+
+
+def test_frame_period_jitter_of_alternating_periods():
+    deviation_s = 40e-6
+    k = np.arange(1001)
+    # Every other exposure end is 40 us early: periods alternate T - d, T + d.
+    end_s = T0_S + k * PERIOD_S - np.where(k % 2, deviation_s, 0.0)
+    jitter = loop_stats.frame_period_jitter({"telescope": {"exposure_end": (k, end_s)}}, RATE_HZ, warmup_s=0.0)
+    assert jitter["mean_period_ms"] == pytest.approx(1.0, abs=1e-6)
+    assert jitter["std_ms"] == pytest.approx(deviation_s * 1e3, abs=1e-3)
+    assert jitter["max_abs_deviation_ms"] == pytest.approx(deviation_s * 1e3, abs=1e-3)
+    assert jitter["p99_abs_deviation_ms"] == pytest.approx(deviation_s * 1e3, abs=1e-3)
+    assert jitter["achieved_rate_hz"] == pytest.approx(RATE_HZ, rel=1e-6)
+    assert jitter["ticks_late"] == 0
+    # One tick 0.6 frame late is counted late, as the telescope counts it.
+    end_s[500] += 0.6 * PERIOD_S
+    jitter = loop_stats.frame_period_jitter({"telescope": {"exposure_end": (k, end_s)}}, RATE_HZ, warmup_s=0.0)
+    assert jitter["ticks_late"] == 1
+    assert jitter["max_abs_deviation_ms"] == pytest.approx(0.6 + deviation_s * 1e3, abs=1e-3)
+
+
+def test_baseline_one_way_latency_per_payload_with_warmup_and_a_lost_message():
+    k = np.arange(300)
+    sent_s = T0_S + k * 0.01
+    one_way_s = {16384: 400e-6, 10: 150e-6}
+    ping, pong = {}, {}
+    for n, delay_s in one_way_s.items():
+        ping[f"ping_{n}_published"] = (k, sent_s)
+        kept = k != 250
+        pong[f"ping_{n}_received"] = (k[kept], sent_s[kept] + delay_s)
+        ping[f"pong_{n}_received"] = (k[kept], sent_s[kept] + 2 * delay_s)
+    stats = loop_stats.baseline_statistics(ping, pong, [16384, 10], warmup_s=1.0)
+    for n, delay_s in one_way_s.items():
+        assert stats[n]["sent"] == 200   # the first second (100 messages) is warm-up
+        assert stats[n]["lost"] == 1
+        assert stats[n]["one_way"]["p99_ms"] == pytest.approx(delay_s * 1e3, abs=1e-3)
+        assert stats[n]["round_trip"]["p50_ms"] == pytest.approx(2 * delay_s * 1e3, abs=1e-3)
+
+
+def test_ratios_to_the_baseline_and_the_summed_transport_floor():
+    hop = {"p50_ms": 1.0, "p99_ms": 3.0, "p999_ms": 6.0, "max_ms": None}
+    base = {"p50_ms": 0.5, "p99_ms": 1.0, "p999_ms": 0.0, "max_ms": 2.0}
+    assert loop_stats.ratios_to_baseline(hop, base) == {"p50": 2.0, "p99": 3.0, "p999": None, "max": None}
+    floor = loop_stats.summed_baseline([base, {"p50_ms": 0.25, "p99_ms": 0.5, "p999_ms": 1.0, "max_ms": 1.0}])
+    assert floor == {"p50_ms": 0.75, "p99_ms": 1.5, "p999_ms": 1.0, "max_ms": 3.0}
+
+
+def test_cpu_shares_over_the_samples_inside_the_window():
+    t = T0_S + np.arange(0.0, 10.0, 0.25)
+    # Start-up at a full core for 2 s, then 0.4 core; the machine has 1.5 cores busy throughout.
+    node_s = np.where(t - T0_S < 2.0, t - T0_S, 2.0 + 0.4 * (t - T0_S - 2.0))
+    shares = loop_stats.cpu_shares(t, {"wfs": node_s, "machine_busy": 1.5 * (t - T0_S)}, T0_S + 3.1, T0_S + 8.9)
+    assert shares["wfs"] == pytest.approx(0.4)
+    assert shares["machine_busy"] == pytest.approx(1.5)
+    assert shares["window_s"] == pytest.approx(5.5)   # samples 3.25 .. 8.75
+    assert loop_stats.cpu_shares(t, {"wfs": node_s}, T0_S + 3.1, T0_S + 3.3)["wfs"] is None
+
+
+@pytest.mark.parametrize("threshold_hz", [50.0, 300.0, 1000.0, 2999.0, 5000.0])
+def test_max_rate_search_finds_the_threshold_within_tolerance(threshold_hz):
+    tolerance = 0.1
+    best, tries = loop_stats.search_max_rate(lambda r: r <= threshold_hz, start_hz=1000.0, min_hz=50.0,
+                                             max_hz=8000.0, tolerance=tolerance)
+    assert threshold_hz / (1 + tolerance) <= best <= threshold_hz
+    assert all(ok == (rate <= threshold_hz) for rate, ok in tries)
+    assert len(tries) == len({rate for rate, _ in tries}) <= 10
+
+
+def test_max_rate_search_limits():
+    best, tries = loop_stats.search_max_rate(lambda r: True, 1000.0, 50.0, 6000.0, 0.1)
+    assert best == 6000.0 and [r for r, _ in tries] == [1000.0, 2000.0, 4000.0, 6000.0]
+    best, tries = loop_stats.search_max_rate(lambda r: False, 1000.0, 100.0, 8000.0, 0.1)
+    assert best is None and [r for r, _ in tries] == [1000.0, 500.0, 250.0, 125.0, 100.0]
+
+
+def test_sustained_needs_no_lost_frame_and_the_nominal_rate():
+    stats = loop_stats.loop_statistics(synthetic_logs(), RATE_HZ, DELAY_FRAMES, warmup_s=0.5)
+    assert loop_stats.sustained(stats, node_lost=0, completed=True) == (True, "")
+    ok, reason = loop_stats.sustained(stats, node_lost=2, completed=True)
+    assert not ok and "nodes counted 2 lost" in reason
+    lost = loop_stats.loop_statistics(synthetic_logs(lost=(5,)), RATE_HZ, DELAY_FRAMES, warmup_s=0.5)
+    assert not loop_stats.sustained(lost, 0, True)[0]
+    slow = loop_stats.loop_statistics(synthetic_logs(), RATE_HZ * 1.05, DELAY_FRAMES, warmup_s=0.5)
+    ok, reason = loop_stats.sustained(slow, 0, True)
+    assert not ok and "achieved" in reason
+    assert not loop_stats.sustained(stats, 0, completed=False)[0]
