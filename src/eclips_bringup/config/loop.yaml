@@ -34,6 +34,16 @@ rtc:
     calibration_file: ""       # from eclips_calibrate
     controller_file: ""        # from the analytic optimiser; '' = integrator_gain on every mode
     integrator_gain: 0.3
+    # Faults (docs/faults.md). realtime only: no WFS frame for this many frame
+    # periods puts the DM in its safe state (detected within one more period).
+    wfs_timeout_frames: 3
+    safe_state: hold           # hold: repeat the last command; bleed: scale it by bleed_factor_per_frame each frame
+    bleed_factor_per_frame: 0.99
+    # Opens the loop when the rms of the reconstructed residual of the controlled
+    # modes, over 10 frames, passes this [m]; it includes the WFS noise, ~0.6 nm a
+    # frame on 10 modes at M_V = 11 and 100 Hz: raise it for faint stars with gains
+    # not optimised for them.
+    divergence_threshold_m: 1.0e-9
 dm:
   ros__parameters:
     num_actuators_across: 64

@@ -4,6 +4,9 @@ Each child runs in its own session (a Ctrl-C in the terminal reaches only the
 supervisor, which then stops the children in order) and is asked by the kernel
 to die with the supervisor (PR_SET_PDEATHSIG), so no node outlives a crashed or
 killed supervisor.
+
+For fault injection a node can be killed (SIGKILL, no clean-up) and started
+again from the same spec while the others keep running.
 """
 from __future__ import annotations
 
@@ -36,6 +39,12 @@ class Supervisor:
         Environment of the children (domain id, discovery range).
     stop_timeout_s : float
         Time a node gets to exit after SIGINT before it is killed.
+
+    Attributes
+    ----------
+    processes : dict
+        The current process of each started node, by name, in start order (a
+        restarted node keeps its place, so :meth:`stop` keeps the order).
     """
 
     specs: tuple
@@ -43,18 +52,44 @@ class Supervisor:
     env: dict
     stop_timeout_s: float = 5.0
     processes: dict = field(default_factory=dict)
+    _started_specs: dict = field(default_factory=dict, init=False, repr=False)
 
     def start(self) -> None:
         for spec in self.specs:
             self.start_node(spec)
 
-    def start_node(self, spec: NodeSpec) -> subprocess.Popen:
+    def start_node(self, spec: NodeSpec, params_file: str | None = None) -> subprocess.Popen:
+        """Start one node, with ``params_file`` instead of the supervisor's if given."""
         command = [executable_path(spec.package, spec.executable), "--ros-args",
-                   "--params-file", self.params_file, "-r", f"__node:={spec.name}"]
+                   "--params-file", params_file or self.params_file, "-r", f"__node:={spec.name}"]
         process = subprocess.Popen(command, env=self.env, start_new_session=True,
                                    preexec_fn=_die_with_parent)
         self.processes[spec.name] = process
+        self._started_specs[spec.name] = spec
         return process
+
+    def kill_node(self, name: str) -> int:
+        """Kill node ``name`` with SIGKILL (a crash: no clean-up, no last status); return its exit status."""
+        process = self.processes[name]
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+        return process.returncode
+
+    def restart_node(self, name: str, params_file: str | None = None) -> subprocess.Popen:
+        """Start node ``name`` again from the spec it was started with.
+
+        ``params_file`` restarts it with other parameters (the supervisor's by default).
+
+        Raises
+        ------
+        RuntimeError
+            If its previous process is still running (stop or kill it first).
+        """
+        process = self.processes[name]
+        if process.poll() is None:
+            raise RuntimeError(f"node '{name}' is still running (pid {process.pid}): stop or kill it first")
+        return self.start_node(self._started_specs[name], params_file)
 
     def failed(self) -> dict:
         """Nodes that have exited on their own, with their exit status."""

@@ -136,7 +136,7 @@ class TelescopeNode(LoopNode):
     def tick(self) -> None:
         """Publish the frame whose exposure has just ended and book the next one."""
         if self._finished():
-            self.state = "finished"
+            self.finish()
             return
         exposure_end_s = self._exposure_end_s(self.frame_index)
         if time.time() - exposure_end_s > 0.5 * self.period_s:
@@ -178,8 +178,13 @@ class TelescopeNode(LoopNode):
         while (not self._finished()
                and self.frame_index <= self.last_answered + 1 + self.p["lockstep_lookahead_frames"]):
             self.publish_frame((self.frame_index + 1) * self.period_s)
-        if self._finished():
-            self.state = "finished"
+        if self._finished() and self.state != "finished":
+            self.finish()
+
+    def finish(self) -> None:
+        """The series is over: say so at once (the RTC then stops watching for WFS frames)."""
+        self.state = "finished"
+        self.publish_status()
 
 
 def main(args=None):

@@ -46,6 +46,7 @@ class DmNode(LoopNode):
         self.pupil_id = f"luvoir_a_{self.p['grid_size_px']}px"
         self.period_s = 1.0 / self.p["rate_hz"]
         self.last_answered = -1
+        self.last_apply_s = -float("inf")
         self.pub = self.create_publisher(DmSurface, TOPIC_DM_SURFACE, LOOP_QOS)
         self.outputs = [self.pub]
         self.create_subscription(DmCommand, TOPIC_COMMAND, self.on_command, LOOP_QOS)
@@ -85,13 +86,19 @@ class DmNode(LoopNode):
         if self.p["timing"] == "lockstep":
             self.publish_surface(msg, opd_m, clipped, apply_s)
         else:
+            # Never before a command that precedes it (a safe-state command is due at
+            # once, the loop command before it 1.5 frames after its exposure).
+            apply_s = max(apply_s, self.last_apply_s)
+            self.last_apply_s = apply_s
             self.call_at(apply_s, lambda: self.apply_now(apply_s, msg, opd_m, clipped))
-        self.count_processed(msg.answers_frame_index, started)
+        # Safe-state commands answer no new frame: the frame accounting counts loop commands.
+        if not msg.safe_state:
+            self.count_processed(msg.answers_frame_index, started)
 
     def apply_now(self, apply_s: float, msg: DmCommand, opd_m, clipped: int) -> None:
         """Apply a command whose time has come (real time), counting it late if it is."""
         now_s = time.time()
-        if now_s - apply_s > 0.5 * self.period_s:
+        if now_s - apply_s > 0.5 * self.period_s and not msg.safe_state:
             self.frames_late += 1
         self.publish_surface(msg, opd_m, clipped, now_s)
 

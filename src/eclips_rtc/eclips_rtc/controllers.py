@@ -17,6 +17,9 @@ from eclips_rtc.transfer import LoopModel, closed_loop_poles
 # Controller poles may sit on the unit circle (the integrator's z = 1) but not
 # outside it; the tolerance absorbs np.roots round-off for b1 = 1.
 _POLE_TOLERANCE = 1e-9
+# sum(a) below this fraction of max |a_m| is a controller with no static gain
+# (e.g. a pure differentiator): restart_from cannot find its steady measurement.
+_STEADY_STATE_TOLERANCE = 1e-9
 
 
 class ArmaBank:
@@ -81,6 +84,28 @@ class ArmaBank:
         """Forget the measurement and command history."""
         self._measurements[:] = 0.0
         self._commands[:] = 0.0
+
+    def restart_from(self, command_m) -> None:
+        """Restart the recursion in the steady state whose command is ``command_m`` (K,).
+
+        For resuming control of a DM that has been holding ``command_m``: every
+        past command is set to it and every past measurement to the constant
+        ``M*`` that keeps the recursion there, ``C = sum(b) C + sum(a) M*``. With
+        integral action (``sum(b) = 1``, the integrator) ``M* = 0``, so the next
+        command is ``command_m + a_0 M_k``; otherwise the next command equals
+        ``command_m`` when the next measurement equals ``M*`` (bumpless). A mode
+        with ``sum(a) = 0`` and no integral action has no such steady state
+        unless ``command_m`` is 0; its past measurements are set to 0.
+        """
+        c = np.asarray(command_m, dtype=float)
+        if c.shape != (self.num_modes,):
+            raise ValueError(f"command must have shape ({self.num_modes},), got {c.shape}")
+        sum_a = self.a.sum(axis=1)
+        has_steady_state = np.abs(sum_a) > _STEADY_STATE_TOLERANCE * np.max(np.abs(self.a), axis=1)
+        steady_m = np.divide(c * (1.0 - self.b.sum(axis=1)), sum_a,
+                             out=np.zeros_like(c), where=has_steady_state)
+        self._measurements[:] = steady_m[:, None]
+        self._commands[:] = c[:, None]
 
     def update(self, measurement) -> np.ndarray:
         """Take ``M_k`` (K,) and return ``C_k`` (K,)."""

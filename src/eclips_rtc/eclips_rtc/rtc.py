@@ -113,10 +113,33 @@ class ModalRtc:
     def num_modes(self) -> int:
         return self.controllers.num_modes
 
-    def step(self, image_e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Estimate (Kcal,) and command (K,) [m rms] for one WFS image."""
+    @property
+    def controlled(self) -> np.ndarray:
+        """(K,) bool: modes with a controller (any ``a`` nonzero); the others stay open."""
+        return np.any(self.controllers.a != 0, axis=1)
+
+    def estimate(self, image_e: np.ndarray) -> np.ndarray:
+        """Modal estimate (Kcal,) [m rms] of the residual seen in one WFS image.
+
+        Raises
+        ------
+        ValueError
+            If the image has the wrong shape or no flux, or the estimate of one of
+            the K modes is not finite.
+        """
         estimate_m = self.calibration.reconstruct(image_e)
-        return estimate_m, self.controllers.update(estimate_m[:self.num_modes])
+        bad = np.nonzero(~np.isfinite(estimate_m[:self.num_modes]))[0]
+        if bad.size:
+            raise ValueError(f"estimate has non-finite values at modes {bad.tolist()}")
+        return estimate_m
+
+    def control(self, estimate_m: np.ndarray) -> np.ndarray:
+        """Command (K,) [m rms] from the estimate of one frame (controller state advances)."""
+        return self.controllers.update(estimate_m[:self.num_modes])
 
     def reset(self) -> None:
         self.controllers.reset()
+
+    def restart_from(self, command_m: np.ndarray) -> None:
+        """Resume control of a DM holding ``command_m`` (K,) (``ArmaBank.restart_from``)."""
+        self.controllers.restart_from(command_m)

@@ -5,20 +5,35 @@ the controllers from a ControllerSet file written by the analytic optimiser
 (per-mode integrator gains or predictive ARMA coefficients), or, without one, an
 integrator with the same gain on every mode. Every controller is checked for
 closed-loop stability at the configured rate and delay before the node starts.
+
+Faults (``docs/faults.md``, logic in ``safety.py``):
+
+- ``realtime`` only: when no WFS frame came for ``wfs_timeout_frames`` periods, the
+  RTC enters ``safe_hold`` or ``safe_bleed`` and sends the DM a safe-state command
+  every frame; the next WFS frame closes the loop again from the command the DM
+  holds. (In lockstep, time stops with the frames: a dead WFS stalls the loop.)
+- When the windowed residual of the controlled modes passes
+  ``divergence_threshold_m``, the RTC opens the loop (``open_loop``): it commands
+  the DM flat once and sends nothing more until it is restarted.
 """
 from __future__ import annotations
 
 import time
 
+import numpy as np
+
 from eclips_common.msgconv import from_float64_field, stamp_from_seconds, to_float64_field
 from eclips_common.node import LoopNode, run_node
 from eclips_common.params import (DELAY_FRAMES, NUM_MODES, PIXELS_ACROSS, RATE_HZ, TIMING, Param, ParameterError,
                                   declare_parameters, load_file)
-from eclips_common.qos import LOOP_QOS, TOPIC_COMMAND, TOPIC_RECONSTRUCTED, TOPIC_WFS_IMAGE
-from eclips_msgs.msg import DmCommand, ModalVector, WfsFrame
+from eclips_common.qos import (LOOP_QOS, STATUS_QOS, TOPIC_COMMAND, TOPIC_RECONSTRUCTED, TOPIC_STATUS,
+                               TOPIC_WFS_IMAGE)
+from eclips_msgs.msg import DmCommand, LoopStatus, ModalVector, WfsFrame
 from eclips_wfs.calibration import Calibration
 
 from .rtc import ControllerSet, ModalRtc
+from .safety import (DIVERGENCE_WINDOW_FRAMES, OPEN_LOOP, RUNNING, SAFE_STATES, DivergenceDetector, SafeCommand,
+                     WfsWatchdog)
 from .transfer import LoopModel
 
 PARAMS = [
@@ -31,6 +46,14 @@ PARAMS = [
           min_value=0.0, max_value=2.0),
     NUM_MODES,
     PIXELS_ACROSS,
+    Param("wfs_timeout_frames", 3, "frame periods without a WFS frame after which the DM is put in its safe "
+          "state (realtime only)", min_value=1, max_value=1000),
+    Param("safe_state", "hold", "DM safe state while the WFS stream is stopped: hold the last command, or "
+          "bleed it to flat", choices=tuple(SAFE_STATES)),
+    Param("bleed_factor_per_frame", 0.99, "factor on the command each frame in the bleed safe state, in (0, 1)",
+          min_value=0.0, max_value=1.0),
+    Param("divergence_threshold_m", 1e-9, f"rms of the reconstructed residual of the controlled modes, over "
+          f"{DIVERGENCE_WINDOW_FRAMES} frames, that opens the loop [m]", min_value=1e-15, max_value=1.0),
 ]
 
 
@@ -41,14 +64,32 @@ class RtcNode(LoopNode):
         self.rtc = self._build_rtc()
         self.basis_id = self.rtc.calibration.basis_id
         self.image_shape = self.rtc.calibration.reference_image.shape
+        self.period_s = 1.0 / self.p["rate_hz"]
+        self.delay_s = self.p["delay_frames"] * self.period_s
         self.command_index = 0
         self.last_wfs_index = -1
+        self.last_command_m = np.zeros(self.rtc.num_modes)
+        self.safe_command, self.divergence = self._build_safety()
         self.cmd_pub = self.create_publisher(DmCommand, TOPIC_COMMAND, LOOP_QOS)
         self.res_pub = self.create_publisher(ModalVector, TOPIC_RECONSTRUCTED, LOOP_QOS)
         self.outputs = [self.cmd_pub]
         self.create_subscription(WfsFrame, TOPIC_WFS_IMAGE, self.on_image, LOOP_QOS)
+        self.watchdog = None
+        if self.p["timing"] == "realtime":
+            self.watchdog = WfsWatchdog(self.period_s, self.p["wfs_timeout_frames"])
+            # One tick a frame both checks the WFS stream and paces the safe-state commands.
+            self.tick_timer = self.create_timer(self.period_s, self.on_tick)
+            self.create_subscription(LoopStatus, TOPIC_STATUS, self.on_status, STATUS_QOS)
         self.get_logger().info(f"{self.rtc.num_modes} modes of {self.basis_id}, "
                                f"{self.p['rate_hz']} Hz, {self.p['delay_frames']} frames delay")
+
+    def _build_safety(self) -> tuple[SafeCommand, DivergenceDetector]:
+        p, name = self.p, self.get_name()
+        try:
+            safe_command = SafeCommand(p["safe_state"], p["bleed_factor_per_frame"])
+        except ValueError as exc:
+            raise ParameterError(name, "bleed_factor_per_frame", f"refused: {exc}") from exc
+        return safe_command, DivergenceDetector(p["divergence_threshold_m"])
 
     def _build_rtc(self) -> ModalRtc:
         p, name = self.p, self.get_name()
@@ -80,17 +121,27 @@ class RtcNode(LoopNode):
 
     def on_image(self, msg: WfsFrame) -> None:
         started = time.perf_counter()
-        self.times.mark("received", msg.frame_index, time.time())
+        received_s = time.time()
+        self.times.mark("received", msg.frame_index, received_s)
+        if self.state == "waiting":
+            # A command sent before the DM is matched is lost: the loop closes once
+            # the DM can hear it, so that its first command is the one applied.
+            self.count_rejected(f"WFS frame {msg.frame_index}: command output not matched yet")
+            return
         if msg.frame_index <= self.last_wfs_index:
             self.count_rejected(f"WFS frame {msg.frame_index} out of order or duplicate "
                                 f"(last {self.last_wfs_index})")
             return
         try:
             image_e = from_float64_field(msg.image_e, self.image_shape, name="WfsFrame.image_e")
-            estimate_m, command_m = self.rtc.step(image_e)
+            estimate_m = self.rtc.estimate(image_e)
         except ValueError as exc:
             self.count_rejected(f"WFS frame {msg.frame_index}: {exc}")
             return
+        if self.watchdog is not None:
+            outage_s = self.watchdog.frame(received_s)
+            if outage_s is not None and self.state != OPEN_LOOP:
+                self._resume(msg.frame_index, outage_s)
         if self.last_wfs_index >= 0:
             self.frames_lost += msg.frame_index - self.last_wfs_index - 1
         self.last_wfs_index = msg.frame_index
@@ -100,15 +151,83 @@ class RtcNode(LoopNode):
         res.header.stamp = stamp
         res.coefficients_m = to_float64_field(estimate_m)
         self.res_pub.publish(res)
-        cmd = DmCommand(frame_index=self.command_index, answers_frame_index=msg.frame_index,
-                        exposure_end_s=msg.exposure_start_s + msg.exposure_s,
-                        basis_id=self.basis_id, space=DmCommand.MODAL)
-        cmd.header.stamp = stamp
-        cmd.values_m = to_float64_field(command_m)
-        self.cmd_pub.publish(cmd)
-        self.times.mark("published", msg.frame_index, time.time())
-        self.command_index += 1
+        exposure_end_s = msg.exposure_start_s + msg.exposure_s
+        if self.state != OPEN_LOOP:
+            rms_m = self.divergence.update(estimate_m[:self.rtc.num_modes][self.rtc.controlled])
+            if rms_m is not None:
+                self._open_loop(msg.frame_index, rms_m, exposure_end_s, stamp)
+            else:
+                self.publish_command(self.rtc.control(estimate_m), exposure_end_s, stamp)
+                self.times.mark("published", msg.frame_index, time.time())
         self.count_processed(msg.frame_index, started)
+
+    def publish_command(self, values_m: np.ndarray, exposure_end_s: float, stamp, safe_state: bool = False) -> None:
+        """Send the DM a command answering the last WFS frame (a safe-state one answers it again)."""
+        cmd = DmCommand(frame_index=self.command_index, answers_frame_index=self.last_wfs_index,
+                        exposure_end_s=exposure_end_s, basis_id=self.basis_id, space=DmCommand.MODAL,
+                        safe_state=safe_state)
+        cmd.header.stamp = stamp
+        cmd.values_m = to_float64_field(values_m)
+        self.cmd_pub.publish(cmd)
+        self.last_command_m = values_m
+        self.command_index += 1
+
+    def publish_safe_command(self, values_m: np.ndarray) -> None:
+        """A safe-state command that the DM applies at once (real time)."""
+        now_s = time.time()
+        # The DM applies a command delay_s after the exposure end it answers.
+        self.publish_command(values_m, now_s - self.delay_s, stamp_from_seconds(now_s), safe_state=True)
+
+    def on_status(self, msg: LoopStatus) -> None:
+        """At the end of the series no more WFS frames come: that is not a WFS failure."""
+        if msg.node_name == "telescope" and msg.state == "finished" and self.state == RUNNING:
+            self.tick_timer.cancel()
+
+    def on_tick(self) -> None:
+        """Once a frame (real time): a safe-state command while in one, else the WFS watchdog."""
+        if self.state in SAFE_STATES.values():
+            self.publish_safe_command(self.safe_command.next_m())
+            return
+        if self.state != RUNNING:
+            return
+        silence_s = self.watchdog.check(time.time())
+        if silence_s is None:
+            return
+        self.state = self.safe_command.state
+        self.safe_command.start(self.last_command_m)
+        self.last_message = (f"WFS stream stopped: no frame for {silence_s * 1e3:.1f} ms "
+                             f"({silence_s / self.period_s:.2f} frames) after frame {self.last_wfs_index}; "
+                             f"DM in {self.state}")
+        self.get_logger().warning(self.last_message)
+        self.publish_safe_command(self.safe_command.next_m())
+        self.publish_status()
+
+    def _resume(self, frame_index: int, outage_s: float) -> None:
+        """Close the loop again from the command the DM holds after a WFS outage."""
+        self.rtc.restart_from(self.last_command_m)
+        self.divergence.reset()
+        self.last_message = (f"WFS frames again from frame {frame_index} after {outage_s * 1e3:.1f} ms "
+                             f"(left {self.state}); loop closed from the command the DM holds")
+        self.state = RUNNING
+        self.get_logger().info(self.last_message)
+        self.publish_status()
+
+    def _open_loop(self, frame_index: int, rms_m: float, exposure_end_s: float, stamp) -> None:
+        """Runtime instability: reset the controllers, flatten the DM once, stay open."""
+        self.rtc.reset()
+        self.state = OPEN_LOOP
+        self.last_message = (f"loop opened at frame {frame_index}: residual {rms_m * 1e12:.1f} pm rms over "
+                             f"{self.divergence.window_frames} frames passed divergence_threshold_m "
+                             f"({self.divergence.threshold_m * 1e12:.1f} pm); DM commanded flat; restart the "
+                             f"RTC to close it")
+        self.get_logger().error(self.last_message)
+        flat_m = np.zeros(self.rtc.num_modes)
+        if self.p["timing"] == "lockstep":
+            # Simulated time: the flat command lands when the frame's own command would have.
+            self.publish_command(flat_m, exposure_end_s, stamp, safe_state=True)
+        else:
+            self.publish_safe_command(flat_m)
+        self.publish_status()
 
 
 def main(args=None):

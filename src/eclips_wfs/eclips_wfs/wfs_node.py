@@ -35,6 +35,9 @@ from .detector import ZwfsDetector
 from .sensor import ExposureModel, last_command_affecting
 from .zwfs import DEFAULT_DOT_DIAMETER_LOD, make_zwfs_pair
 
+# DM states kept before the latest one when no exposure consumes them [s].
+DM_HISTORY_S = 1.0
+
 PARAMS = [
     RATE_HZ,
     TIMING,
@@ -96,6 +99,9 @@ class WfsNode(LoopNode):
         if self.last_image_window[0] <= msg.applied_time_s < self.last_image_window[1]:
             self.frames_late += 1
         self.dm_answered = max(self.dm_answered, msg.answers_frame_index)
+        # Exposures only forget the DM states they are past; without exposures (no
+        # telescope frames) safe-state surfaces would pile up.
+        self.exposure.dm.discard_before(msg.applied_time_s - DM_HISTORY_S)
         self.process_ready()
 
     def on_opd(self, msg: OpdFrame) -> None:

@@ -1,0 +1,185 @@
+"""Fault handling of the RTC: WFS watchdog, safe-state commands, divergence detection.
+
+Pure and ROS-free: the RTC node feeds these classes wall-clock times [s] and modal
+vectors [m rms] and acts on what they return (``docs/faults.md``).
+
+- :class:`WfsWatchdog` declares the WFS stream stopped when no frame came for
+  ``timeout_frames`` frame periods, and says when it comes back.
+- :class:`SafeCommand` is the command the RTC repeats every frame meanwhile: the
+  last command held, or bled geometrically towards flat.
+- :class:`DivergenceDetector` says when the residual, averaged over a short
+  window, has grown past a threshold: the loop has become unstable at run time.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+
+RUNNING = "running"
+SAFE_HOLD = "safe_hold"
+SAFE_BLEED = "safe_bleed"
+OPEN_LOOP = "open_loop"
+#: ``safe_state`` parameter value -> the RTC state it puts the loop in.
+SAFE_STATES = {"hold": SAFE_HOLD, "bleed": SAFE_BLEED}
+
+#: Frames whose residual the divergence detector averages: long enough that the
+#: photon noise of one frame cannot open the loop (the mean square of 10 frames of
+#: 10 modes scatters by 14 %), short enough that a loop growing by 5 % a frame is
+#: caught a few frames after it crosses the threshold.
+DIVERGENCE_WINDOW_FRAMES = 10
+
+
+class WfsWatchdog:
+    """Declares the WFS stream stopped after ``timeout_frames`` periods without a frame.
+
+    Call :meth:`frame` when a WFS frame arrives and :meth:`check` once a frame
+    period. The watchdog arms at the first frame (before it the loop has not
+    started), trips at the first check at least ``timeout_frames`` periods after
+    the last frame, and clears at the next frame.
+
+    Parameters
+    ----------
+    period_s : float
+        Frame period [s], > 0.
+    timeout_frames : int
+        Frame periods without a frame that mean the stream has stopped, >= 1.
+
+    Raises
+    ------
+    ValueError
+        For a non-positive period or a timeout below one frame.
+    """
+
+    def __init__(self, period_s: float, timeout_frames: int):
+        if not period_s > 0:
+            raise ValueError(f"period_s must be > 0, got {period_s}")
+        if timeout_frames < 1:
+            raise ValueError(f"timeout_frames must be >= 1, got {timeout_frames}")
+        self.timeout_s = timeout_frames * period_s
+        self.last_frame_s = math.nan
+        self.stopped = False
+
+    @property
+    def armed(self) -> bool:
+        """Whether a frame has been seen (the loop has started)."""
+        return not math.isnan(self.last_frame_s)
+
+    def frame(self, now_s: float) -> float | None:
+        """Record a frame arriving at ``now_s``.
+
+        Returns
+        -------
+        float or None
+            The outage [s] (time since the frame before) when the stream had been
+            declared stopped, else None.
+        """
+        outage_s = now_s - self.last_frame_s if self.stopped else None
+        self.last_frame_s = now_s
+        self.stopped = False
+        return outage_s
+
+    def check(self, now_s: float) -> float | None:
+        """Periodic check at ``now_s``.
+
+        Returns
+        -------
+        float or None
+            The silence [s] since the last frame when this check declares the
+            stream stopped, else None (also while it stays stopped).
+        """
+        if not self.armed or self.stopped:
+            return None
+        silence_s = now_s - self.last_frame_s
+        if silence_s < self.timeout_s:
+            return None
+        self.stopped = True
+        return silence_s
+
+
+class SafeCommand:
+    """The modal command repeated every frame while the loop is in a safe state.
+
+    ``hold`` repeats the last command (the DM keeps its shape, and a restarted WFS
+    learns it from the surfaces the DM republishes); ``bleed`` multiplies it by
+    ``bleed_factor_per_frame`` every frame, towards a flat DM.
+
+    Parameters
+    ----------
+    safe_state : {"hold", "bleed"}
+    bleed_factor_per_frame : float
+        In (0, 1); used by ``bleed`` only.
+
+    Raises
+    ------
+    ValueError
+        For another safe state or a factor outside (0, 1).
+    """
+
+    def __init__(self, safe_state: str, bleed_factor_per_frame: float):
+        if safe_state not in SAFE_STATES:
+            raise ValueError(f"safe_state must be one of {', '.join(SAFE_STATES)}, got {safe_state!r}")
+        if not 0.0 < bleed_factor_per_frame < 1.0:
+            raise ValueError(f"bleed_factor_per_frame must be in (0, 1), got {bleed_factor_per_frame}")
+        self.state = SAFE_STATES[safe_state]
+        self._factor = bleed_factor_per_frame if safe_state == "bleed" else 1.0
+        self._command_m = np.zeros(0)
+
+    def start(self, last_command_m) -> None:
+        """Enter the safe state from the last command the DM was sent (K,) [m rms]."""
+        self._command_m = np.array(last_command_m, dtype=float)
+
+    def next_m(self) -> np.ndarray:
+        """The command (K,) [m rms] of the next frame in the safe state."""
+        self._command_m = self._command_m * self._factor
+        return self._command_m.copy()
+
+
+class DivergenceDetector:
+    """Says when the windowed rms of the residual passes a threshold.
+
+    The rms of a frame is the root sum of squares of its modal residuals (the
+    wavefront rms of the modes, which are orthonormal); the windowed rms is the
+    root of the mean square over the last ``window_frames`` frames. Nothing is
+    decided before the window is full.
+
+    Parameters
+    ----------
+    threshold_m : float
+        Windowed rms [m] above which the loop is declared divergent, > 0.
+    window_frames : int
+        Frames averaged, >= 1.
+
+    Raises
+    ------
+    ValueError
+        For a non-positive threshold or an empty window.
+    """
+
+    def __init__(self, threshold_m: float, window_frames: int = DIVERGENCE_WINDOW_FRAMES):
+        if not threshold_m > 0:
+            raise ValueError(f"threshold_m must be > 0, got {threshold_m}")
+        if window_frames < 1:
+            raise ValueError(f"window_frames must be >= 1, got {window_frames}")
+        self.threshold_m = threshold_m
+        self.window_frames = window_frames
+        self._squares_m2 = deque(maxlen=window_frames)
+
+    def reset(self) -> None:
+        """Forget the window (the residuals before a gap say nothing of the loop after it)."""
+        self._squares_m2.clear()
+
+    def update(self, residual_m) -> float | None:
+        """Add one frame's residual (K,) [m rms].
+
+        Returns
+        -------
+        float or None
+            The windowed rms [m] when it passes the threshold, else None.
+        """
+        self._squares_m2.append(float(np.sum(np.square(residual_m))))
+        if len(self._squares_m2) < self.window_frames:
+            return None
+        rms_m = math.sqrt(sum(self._squares_m2) / self.window_frames)
+        return rms_m if rms_m > self.threshold_m else None
