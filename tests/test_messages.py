@@ -37,7 +37,7 @@ def sample(msg_type):
     return msg_type(**values)
 
 
-TYPES = [m.OpdFrame, m.WfsFrame, m.ModalVector, m.DmCommand, m.DmSurface, m.LoopStatus]
+TYPES = [m.OpdFrame, m.WfsFrame, m.ModalVector, m.DmCommand, m.DmSurface, m.LoopStatus, m.LoopEvent]
 
 
 @pytest.fixture

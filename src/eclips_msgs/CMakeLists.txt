@@ -12,6 +12,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/DmCommand.msg"
   "msg/DmSurface.msg"
   "msg/LoopStatus.msg"
+  "msg/LoopEvent.msg"
   DEPENDENCIES std_msgs
 )
 

@@ -13,6 +13,12 @@ Series are found by message type and ``quantity``, not by topic name, so bags
 written by ``ros2 bag record`` with remapped topics work as long as they carry
 eclips_msgs types. A bag whose writer was killed (no ``metadata.yaml``) is
 rebuilt first with :func:`eclips_analysis.recording.recover_bag`.
+
+Runs with holes (a node killed, frames lost, spans marked invalid) are read as
+they are: the loop events of the bag (``eclips_msgs/msg/LoopEvent``) are listed,
+missing frames are left out rather than interpolated (NaN in the arrays), the
+statistics use the frames there are, and the PSDs average Welch over the
+contiguous segments at least one Welch segment long (:func:`segmented_psd`).
 """
 from __future__ import annotations
 
@@ -30,9 +36,11 @@ from scipy.signal import welch
 from tqdm import tqdm
 
 from .contrast_model import ModalContrastModel, stand_in_model
+from .loop_events import LoopEvent
 from .recording import KEY_CONFIG_YAML, KEY_GAPS, METADATA_FILENAME, RecoveryReport, recover_bag
 
 MODAL_VECTOR = "eclips_msgs/msg/ModalVector"
+LOOP_EVENT = "eclips_msgs/msg/LoopEvent"
 #: Roles of the series, by the ModalVector constant naming their quantity.
 ROLES = {"residual": "TRUE_RESIDUAL", "disturbance": "DISTURBANCE",
          "reconstructed": "RECONSTRUCTED_RESIDUAL"}
@@ -76,6 +84,7 @@ class RunData:
     custom_data: dict
     records: dict[str, ModalRecord]
     gaps: list = field(default_factory=list)
+    events: list[LoopEvent] = field(default_factory=list)
     recovery: RecoveryReport | None = None
 
     @property
@@ -134,6 +143,12 @@ def load_run(path: str | Path, *, recover: bool = True, progress: bool = False) 
                                  f"(the bag holds: {', '.join(found) or 'nothing'})")
         constants = reader.typestore.types[MODAL_VECTOR]
         raw = _collect(reader, modal, progress, path.name)
+        event_connections = [c for c in reader.connections if c.msgtype == LOOP_EVENT]
+        events = []
+        if event_connections:  # no connections at all would mean all of them to rosbags
+            events = sorted((LoopEvent.from_msg(reader.deserialize(data, LOOP_EVENT))
+                             for _, _, data in reader.messages(connections=event_connections)),
+                            key=lambda e: e.stamp_ns)
     # rosbags' unified Reader does not expose custom_data; metadata.yaml is rosbag2's documented format.
     info = yaml.safe_load((path / METADATA_FILENAME).read_text("utf8"))["rosbag2_bagfile_information"]
     custom_data = dict(info.get("custom_data") or {})
@@ -158,7 +173,7 @@ def load_run(path: str | Path, *, recover: bool = True, progress: bool = False) 
             coefficients_m=np.stack([r[3] for r in rows]))
     gaps = json.loads(custom_data.get(KEY_GAPS, "[]"))
     return RunData(path=path, name=path.name, custom_data=custom_data, records=records, gaps=gaps,
-                   recovery=recovery)
+                   events=events, recovery=recovery)
 
 
 def frame_rate_hz(record: ModalRecord) -> float:
@@ -179,23 +194,43 @@ def frame_rate_hz(record: ModalRecord) -> float:
     return float(1.0 / period_s)
 
 
+def true_runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """``(start, stop)`` positions of the runs of True in a boolean array."""
+    edges = np.diff(np.concatenate([[0], np.asarray(mask, dtype=np.int8), [0]]))
+    return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()))
+
+
 @dataclass
 class UniformSeries:
-    """A modal series on every frame index from the first to the last."""
+    """A modal series on every frame index from the first to the last.
+
+    Attributes
+    ----------
+    frame_index : ndarray of int, shape (N,)
+    coefficients_m : ndarray, shape (N, K)
+        NaN on the frames without data.
+    valid : ndarray of bool, shape (N,)
+        The frames with data.
+    """
 
     frame_index: np.ndarray
     coefficients_m: np.ndarray
+    valid: np.ndarray
     missing_frames: int
     duplicate_frames: int
     frames_in_gaps: int
 
+    def missing_spans(self) -> list[tuple[int, int]]:
+        """``(first, last)`` frame indices of the runs of frames without data."""
+        return [(int(self.frame_index[a]), int(self.frame_index[b - 1])) for a, b in true_runs(~self.valid)]
+
 
 def uniform_series(record: ModalRecord, gaps=()) -> UniformSeries:
-    """Put a record on consecutive frame indices, for Welch and time averages.
+    """Put a record on consecutive frame indices, the frames without data marked.
 
     Duplicates keep their first copy; frames inside a recorded gap (on this topic
-    or on all topics) are dropped; missing frames are filled by linear
-    interpolation per mode, and counted (the summary reports them).
+    or on all topics) are dropped; missing frames are NaN and counted (the
+    summary reports them): an interpolated stretch would pass for data.
     """
     keep = np.ones(record.frame_index.size, dtype=bool)
     keep[1:] = np.diff(record.frame_index) > 0
@@ -209,8 +244,11 @@ def uniform_series(record: ModalRecord, gaps=()) -> UniformSeries:
     if frames.size < 2:
         raise NotAnEclipsRun(f"{record.topic}: fewer than two usable frames")
     full = np.arange(frames[0], frames[-1] + 1)
-    filled = np.column_stack([np.interp(full, frames, values[:, i]) for i in range(values.shape[1])])
-    return UniformSeries(full, filled, int(full.size - frames.size), duplicates, int(in_gaps.sum()))
+    valid = np.zeros(full.size, dtype=bool)
+    valid[frames - frames[0]] = True
+    coefficients_m = np.full((full.size, values.shape[1]), np.nan)
+    coefficients_m[frames - frames[0]] = values
+    return UniformSeries(full, coefficients_m, valid, int(full.size - frames.size), duplicates, int(in_gaps.sum()))
 
 
 def default_nperseg(num_frames: int) -> int:
@@ -227,6 +265,56 @@ def modal_psd(coefficients_m: np.ndarray, rate_hz: float, nperseg: int) -> tuple
     f_hz, psd = welch(coefficients_m, fs=rate_hz, nperseg=nperseg, axis=0, detrend=False,
                       scaling="density")
     return f_hz, psd.T
+
+
+def segmented_psd(coefficients_m: np.ndarray, valid: np.ndarray, rate_hz: float, nperseg: int
+                  ) -> tuple[np.ndarray, np.ndarray, dict]:
+    """`modal_psd` of a series with holes: Welch on each contiguous stretch, averaged.
+
+    Each run of valid frames at least ``nperseg`` long gets its own Welch
+    estimate (half-overlapping Hann windows, as `modal_psd`), weighted by its
+    number of windows: the mean over every window that fits between the holes,
+    none straddling one. Shorter runs are left out of the PSD (their frames still
+    count in the rms).
+
+    Returns
+    -------
+    f_hz, psd_m2_per_hz
+        As `modal_psd`.
+    info : dict
+        ``segments`` and ``frames`` used, ``windows`` averaged.
+
+    Raises
+    ------
+    NotAnEclipsRun
+        No run of ``nperseg`` valid frames.
+    """
+    step = nperseg - nperseg // 2
+    total, windows, used = None, 0, []
+    for start, stop in true_runs(valid):
+        if stop - start < nperseg:
+            continue
+        f_hz, psd = modal_psd(coefficients_m[start:stop], rate_hz, nperseg)
+        count = 1 + (stop - start - nperseg) // step
+        total = psd * count if total is None else total + psd * count
+        windows += count
+        used.append(stop - start)
+    if total is None:
+        raise NotAnEclipsRun(f"no run of {nperseg} consecutive frames for a Welch segment")
+    return f_hz, total / windows, {"segments": len(used), "frames": int(sum(used)), "windows": int(windows)}
+
+
+def event_times_s(events, record: ModalRecord, frame0: int, rate_hz: float) -> list[float]:
+    """Times of ``events`` on the analysis time axis (frames since ``frame0`` / rate).
+
+    Event stamps are wall-clock receive times; they are put on the frame axis
+    through the receive times of ``record``'s frames (in lockstep, simulated time
+    runs at its own pace), clamped to the recorded span.
+    """
+    order = np.argsort(record.frame_index, kind="stable")
+    bag_ns = np.maximum.accumulate(record.bag_time_ns[order])
+    frames = record.frame_index[order]
+    return [float((np.interp(e.stamp_ns, bag_ns, frames) - frame0) / rate_hz) for e in events]
 
 
 def predict(config: dict | None) -> np.ndarray | None:
@@ -308,7 +396,11 @@ def build_contrast_model(kind: str, num_modes: int, basis_path: str | None = Non
 
 @dataclass
 class RunAnalysis:
-    """Numbers and arrays of one analysed run (see :func:`analyze_run`)."""
+    """Numbers and arrays of one analysed run (see :func:`analyze_run`).
+
+    The arrays are on every frame from the first to the last; ``valid`` marks
+    the frames with data, the others are NaN.
+    """
 
     name: str
     path: str
@@ -316,6 +408,7 @@ class RunAnalysis:
     rate_hz: float
     num_modes: int
     time_s: np.ndarray
+    valid: np.ndarray
     residual_m: np.ndarray
     disturbance_m: np.ndarray | None
     reconstructed_m: np.ndarray | None
@@ -327,6 +420,10 @@ class RunAnalysis:
     contrast_window_s: float
     contrast_model_label: str
     summary: dict
+
+
+def _longest_run(mask: np.ndarray) -> int:
+    return max((stop - start for start, stop in true_runs(mask)), default=0)
 
 
 def _rms(values_m: np.ndarray) -> np.ndarray:
@@ -362,17 +459,22 @@ def analyze_run(run: RunData, model: ModalContrastModel, model_label: str, *, ra
     num_modes = res.coefficients_m.shape[1]
     if model.num_modes != num_modes:
         raise ValueError(f"contrast model has {model.num_modes} modes, {run.name} has {num_modes}")
-    nperseg = default_nperseg(res.frame_index.size) if nperseg is None else min(nperseg, res.frame_index.size)
-    f_hz, psd_res = modal_psd(res.coefficients_m, rate_hz, nperseg)
-    time_s = (res.frame_index - res.frame_index[0]) / rate_hz
-    series_info = {"residual": {"topic": residual.topic, "frames": int(res.frame_index.size),
-                                "missing_frames": res.missing_frames,
-                                "duplicate_frames": res.duplicate_frames,
-                                "frames_in_gaps": res.frames_in_gaps}}
-    per_mode = {"residual_rms_m": _rms(res.coefficients_m),
-                "residual_mean_m": res.coefficients_m.mean(axis=0),
+    nperseg = min(default_nperseg(int(res.valid.sum())) if nperseg is None else nperseg, _longest_run(res.valid))
+    if nperseg < 2:
+        raise NotAnEclipsRun(f"{run.name}: {residual.topic} has no two consecutive frames")
+    f_hz, psd_res, welch_info = segmented_psd(res.coefficients_m, res.valid, rate_hz, nperseg)
+    frame0 = int(res.frame_index[0])
+    time_s = (res.frame_index - frame0) / rate_hz
+    values = res.coefficients_m[res.valid]
+    series_info = {"residual": {
+        "topic": residual.topic, "frames": int(res.frame_index.size), "missing_frames": res.missing_frames,
+        "duplicate_frames": res.duplicate_frames, "frames_in_gaps": res.frames_in_gaps,
+        "missing_spans": [{"first_frame": a, "last_frame": b, "start_s": (a - frame0) / rate_hz,
+                           "end_s": (b + 1 - frame0) / rate_hz} for a, b in res.missing_spans()]}}
+    per_mode = {"residual_rms_m": _rms(values),
+                "residual_mean_m": values.mean(axis=0),
                 "residual_psd_peak_hz": [_psd_peak_hz(f_hz, p) for p in psd_res]}
-    second_moment_m2 = np.mean(res.coefficients_m ** 2, axis=0)
+    second_moment_m2 = np.mean(values ** 2, axis=0)
     totals = {"residual_rms_m": float(np.sqrt(second_moment_m2.sum())),
               "residual_psd_peak_hz": _psd_peak_hz(f_hz, psd_res.sum(axis=0))}
 
@@ -381,17 +483,24 @@ def analyze_run(run: RunData, model: ModalContrastModel, model_label: str, *, ra
         d = uniform_series(run.records["disturbance"], run.gaps)
         series_info["disturbance"] = {"topic": run.records["disturbance"].topic,
                                       "frames": int(d.frame_index.size), "missing_frames": d.missing_frames}
-        # Same frames as the residual, so before/after describe the same time span.
-        common = np.isin(d.frame_index, res.frame_index)
-        dist = d.coefficients_m[common]
-        if dist.shape[1] != num_modes:
-            raise NotAnEclipsRun(f"{run.name}: disturbance has {dist.shape[1]} modes, residual {num_modes}")
-        _, psd_dist = modal_psd(dist, rate_hz, min(nperseg, len(dist)))
-        per_mode["disturbance_rms_m"] = _rms(dist)
+        if d.coefficients_m.shape[1] != num_modes:
+            raise NotAnEclipsRun(f"{run.name}: disturbance has {d.coefficients_m.shape[1]} modes, "
+                                 f"residual {num_modes}")
+        # On the residual's frames, so that before/after describe the same time span.
+        dist = np.full_like(res.coefficients_m, np.nan)
+        inside = d.valid & (d.frame_index >= frame0) & (d.frame_index <= res.frame_index[-1])
+        dist[d.frame_index[inside] - frame0] = d.coefficients_m[inside]
+        both = res.valid & np.isfinite(dist[:, 0])
+        if _longest_run(both) < 2:
+            raise NotAnEclipsRun(f"{run.name}: disturbance and residual share no two consecutive frames")
+        dist[~both] = np.nan
+        dist_values = dist[both]
+        _, psd_dist, _ = segmented_psd(dist, both, rate_hz, min(nperseg, _longest_run(both)))
+        per_mode["disturbance_rms_m"] = _rms(dist_values)
         with np.errstate(divide="ignore", invalid="ignore"):
             per_mode["rejection_rms_ratio"] = per_mode["residual_rms_m"] / per_mode["disturbance_rms_m"]
-        totals["disturbance_rms_m"] = float(np.sqrt(np.mean(dist ** 2, axis=0).sum()))
-        totals["disturbance_long_exposure_intensity"] = model.mean_intensity(np.mean(dist ** 2, axis=0))
+        totals["disturbance_rms_m"] = float(np.sqrt(np.mean(dist_values ** 2, axis=0).sum()))
+        totals["disturbance_long_exposure_intensity"] = model.mean_intensity(np.mean(dist_values ** 2, axis=0))
     recon = None
     if "reconstructed" in run.records:
         rec = run.records["reconstructed"]
@@ -400,8 +509,9 @@ def analyze_run(run: RunData, model: ModalContrastModel, model_label: str, *, ra
                                  f"residual {num_modes}")
         series_info["reconstructed"] = {"topic": rec.topic, "frames": int(rec.frame_index.size)}
         # The estimate of frame k against the truth of frame k.
-        frames, i_rec, i_res = np.intersect1d(rec.frame_index, res.frame_index, return_indices=True)
+        frames, i_rec, i_res = np.intersect1d(rec.frame_index, res.frame_index[res.valid], return_indices=True)
         if frames.size:
+            i_res = np.flatnonzero(res.valid)[i_res]
             recon = np.full_like(res.coefficients_m, np.nan)
             recon[i_res] = rec.coefficients_m[i_rec]
             error = rec.coefficients_m[i_rec] - res.coefficients_m[i_res]
@@ -409,13 +519,17 @@ def analyze_run(run: RunData, model: ModalContrastModel, model_label: str, *, ra
             totals["estimation_error_rms_m"] = float(np.sqrt(np.mean(error ** 2, axis=0).sum()))
 
     # Eq. 10 is linear in <a_i^2>: the per-frame values average to the long-exposure one.
-    contrast_per_frame = model.mean_intensity(res.coefficients_m ** 2)
+    contrast_per_frame = np.full(res.frame_index.size, np.nan)
+    contrast_per_frame[res.valid] = model.mean_intensity(values ** 2)
     window = np.ones(min(max(1, int(round(contrast_window_s * rate_hz))), contrast_per_frame.size))
-    # Centred moving mean; near the ends it averages over the frames there are.
-    contrast_windowed = (np.convolve(contrast_per_frame, window, mode="same")
-                         / np.convolve(np.ones_like(contrast_per_frame), window, mode="same"))
+    # Centred moving mean over the frames there are (near the ends and the holes too).
+    with np.errstate(invalid="ignore"):
+        contrast_windowed = (np.convolve(np.where(res.valid, contrast_per_frame, 0.0), window, mode="same")
+                             / np.convolve(res.valid.astype(float), window, mode="same"))
     totals["long_exposure_intensity"] = model.mean_intensity(second_moment_m2)
     totals["floor_intensity"] = model.floor_intensity
+    events = [dict(e.as_dict(), time_s=t)
+              for e, t in zip(run.events, event_times_s(run.events, residual, frame0, rate_hz))]
 
     predicted = predict(run.config)
     prediction = None
@@ -428,8 +542,10 @@ def analyze_run(run: RunData, model: ModalContrastModel, model_label: str, *, ra
     summary = {
         "name": run.name, "path": str(run.path), "basis_id": basis_id, "rate_hz": rate_hz,
         "num_modes": num_modes, "duration_s": float(res.frame_index.size / rate_hz),
-        "welch": {"nperseg": int(nperseg), "df_hz": float(rate_hz / nperseg), "scaling": "one-sided, m^2/Hz"},
-        "series": series_info, "total": totals,
+        "welch": dict(welch_info, nperseg=int(nperseg), df_hz=float(rate_hz / nperseg),
+                      scaling="one-sided, m^2/Hz",
+                      method="Welch on each run of consecutive frames, averaged over all windows"),
+        "series": series_info, "total": totals, "events": events,
         "per_mode": {k: np.asarray(v, dtype=float).tolist() for k, v in per_mode.items()},
         "contrast_model": model_label, "contrast_window_s": contrast_window_s,
         "prediction": prediction, "gaps": run.gaps,
@@ -438,10 +554,10 @@ def analyze_run(run: RunData, model: ModalContrastModel, model_label: str, *, ra
         "has_config": run.config is not None,
     }
     return RunAnalysis(name=run.name, path=str(run.path), basis_id=basis_id, rate_hz=rate_hz,
-                       num_modes=num_modes, time_s=time_s, residual_m=res.coefficients_m,
+                       num_modes=num_modes, time_s=time_s, valid=res.valid, residual_m=res.coefficients_m,
                        disturbance_m=dist, reconstructed_m=recon, f_hz=f_hz,
                        psd_residual_m2_per_hz=psd_res, psd_disturbance_m2_per_hz=psd_dist,
-                       contrast_per_frame=np.atleast_1d(contrast_per_frame),
+                       contrast_per_frame=contrast_per_frame,
                        contrast_windowed=contrast_windowed, contrast_window_s=contrast_window_s,
                        contrast_model_label=model_label, summary=summary)
 

@@ -9,9 +9,19 @@ LoopStatus ``frames_rejected`` and logged; frames that never reached the
 recorder (jumps of the frame counter every loop message carries after its
 header) are counted in ``frames_lost`` and logged. (DDS ``message_lost`` event
 callbacks are not used: with the EventsExecutor of rclpy 7.1.6 they deadlock in
-``take_data``, measured here.) The bag is finished
-(summary, ``metadata.yaml``) when the node is destroyed, i.e. on SIGINT/SIGTERM;
-a SIGKILLed bag is rebuilt by :func:`eclips_analysis.recording.recover_bag`.
+``take_data``, measured here.)
+
+Events (:mod:`eclips_analysis.loop_events`): every frame gap, every node whose
+LoopStatus heartbeat stops for ``node_silent_after_s`` (or that announces its
+stop) and comes back, and the first write failure become a ``LoopEvent``,
+published on ``/eclips/events`` and written into the bag; events other tools
+publish there are recorded too.
+
+A full disk (ENOSPC, EFBIG) never stops the node: the bag file is closed where
+it is, every later message is counted rejected, the loop is not disturbed. The
+bag is finished (summary, ``metadata.yaml``) when the node is destroyed, i.e. on
+SIGINT/SIGTERM; a SIGKILLed or write-failed bag is rebuilt by
+:func:`eclips_analysis.recording.recover_bag`.
 """
 from __future__ import annotations
 
@@ -23,11 +33,15 @@ from functools import partial
 from pathlib import Path
 
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message, serialize_message
 
 from eclips_common.node import LoopNode, run_node
 from eclips_common.params import Param, ParameterError, declare_parameters
-from eclips_common.qos import LOOP_QOS, LOOP_TOPICS, STATUS_QOS, TOPIC_STATUS
+from eclips_common.qos import LOOP_QOS, LOOP_TOPICS, STATUS_QOS, TOPIC_EVENTS, TOPIC_STATUS
+from eclips_msgs.msg import LoopEvent, LoopStatus
 
+from .loop_events import EventKind, NodeLiveness
+from .loop_events import LoopEvent as Event
 from .recording import RunRecorder, TopicSpec, WriteResult, qos_from_profile, run_configuration
 
 PARAMS = [
@@ -42,7 +56,11 @@ PARAMS = [
           min_value=1, max_value=10_000),
     Param("flush_interval_s", 1.0, "longest time recorded data stays in memory (what a kill loses) [s]",
           min_value=0.05, max_value=60.0),
+    Param("node_silent_after_s", 2.5, "a node whose 1 Hz LoopStatus stops this long is reported silent [s]",
+          min_value=1.1, max_value=3600.0),
 ]
+#: Topics whose messages carry no frame counter after their header (no gaps to follow).
+UNCOUNTED_TOPICS = (TOPIC_STATUS, TOPIC_EVENTS)
 
 
 def topic_qos(topic: str) -> QoSProfile:
@@ -93,13 +111,21 @@ class RecorderNode(LoopNode):
             raise ParameterError(self.get_name(), "run_name", f"names an existing path {path}")
         specs = [TopicSpec(topic, msgtype, qos_from_profile(topic_qos(topic)),
                            p["large_topic_decimation"] if size == "large" else 1,
-                           counts_frames=topic != TOPIC_STATUS)
+                           counts_frames=topic not in UNCOUNTED_TOPICS)
                  for topic, (msgtype, size) in LOOP_TOPICS.items()]
-        self.recorder = RunRecorder(path, specs, flush_interval_s=p["flush_interval_s"],
+        self.recorder = RunRecorder(path, specs, flush_interval_s=p["flush_interval_s"], reporter=self.get_name(),
                                     custom_data=run_configuration(config_yaml, p["config_file"], run_name))
-        self.recorder.open()
+        try:
+            self.recorder.open()
+        except OSError as error:
+            raise ParameterError(self.get_name(), "output_dir", f"cannot be written ({path}): {error}") from error
         # offer() flushes while messages flow; the timer covers a quiet loop.
         self.create_timer(p["flush_interval_s"], self.flush)
+        self.events_pub = self.create_publisher(LoopEvent, TOPIC_EVENTS, LOOP_QOS)
+        self.liveness = NodeLiveness(p["node_silent_after_s"], reporter=self.get_name(), ignore=[self.get_name()])
+        # A few checks per threshold: a silence is reported at most a fifth of it late.
+        self.create_timer(p["node_silent_after_s"] / 5, self.check_liveness)
+        self.write_failure_reported = False
         self.received = 0
         for spec, (_, size) in zip(specs, LOOP_TOPICS.values()):
             depth = p["large_queue_depth"] if size == "large" else p["small_queue_depth"]
@@ -112,26 +138,62 @@ class RecorderNode(LoopNode):
 
     def on_message(self, topic: str, data: bytes) -> None:
         started = time.perf_counter()
+        receive_ns = time.time_ns()
         self.received += 1
-        counters = self.recorder.counters[topic]
-        lost_before = counters.lost
-        if self.recorder.offer(topic, time.time_ns(), data) is WriteResult.FAILED:
-            self.count_rejected(f"could not write a message: {self.recorder.last_error}")
-        else:
+        if topic == TOPIC_EVENTS and deserialize_message(data, LoopEvent).reporter == self.get_name():
+            return  # written when it was emitted
+        if self.write(topic, receive_ns, data):
             self.count_processed(self.received, started)
-        if counters.lost != lost_before:
-            self.frames_lost += counters.lost - lost_before
-            self.last_message = (f"{topic}: {counters.lost - lost_before} frame(s) before frame "
-                                 f"{counters.last_frame} never reached the recorder")
-            self.get_logger().warning(self.last_message, throttle_duration_sec=1.0)
+        for gap in self.recorder.take_frame_gaps():
+            self.frames_lost += gap.missing_frames
+            self.last_message = gap.message
+            self.get_logger().warning(gap.message, throttle_duration_sec=1.0)
+            self.emit(gap)
+        if topic == TOPIC_STATUS:
+            status = deserialize_message(data, LoopStatus)
+            event = self.liveness.status(status.node_name, status.state, status.frames_processed, receive_ns)
+            if event is not None:
+                self.get_logger().warning(event.message)
+                self.emit(event)
+
+    def check_liveness(self) -> None:
+        for event in self.liveness.check(time.time_ns()):
+            self.last_message = event.message
+            self.get_logger().warning(event.message)
+            self.emit(event)
+
+    def emit(self, event: Event) -> None:
+        """Publish ``event`` on /eclips/events and write it into the bag."""
+        msg = event.to_msg(LoopEvent)
+        self.events_pub.publish(msg)
+        self.write(TOPIC_EVENTS, event.stamp_ns, serialize_message(msg))
+
+    def write(self, topic: str, timestamp_ns: int, data: bytes) -> bool:
+        """Offer one message to the bag; count and report a failure. False if it failed."""
+        failed = self.recorder.offer(topic, timestamp_ns, data) is WriteResult.FAILED
+        if failed:
+            self.count_rejected(f"could not write a message: {self.recorder.last_error}")
+        self.report_write_failure()
+        return not failed
 
     def flush(self) -> None:
-        if not self.recorder.is_open:
-            return
-        try:
+        if self.recorder.is_open:
             self.recorder.flush()
-        except Exception as error:  # a full disk must be reported, not kill the recorder
-            self.count_rejected(f"could not flush the bag: {type(error).__name__}: {error}")
+            self.report_write_failure()
+
+    def report_write_failure(self) -> None:
+        """Once, when the bag file has failed: say so loudly and publish a WRITE_FAILED event."""
+        if not self.recorder.write_error or self.write_failure_reported:
+            return
+        self.write_failure_reported = True
+        # The messages of the chunk that never reached the disk are rejected too.
+        self.frames_rejected = self.recorder.total_failed
+        self.last_message = (f"bag {self.recorder.path} can no longer be written ({self.recorder.write_error}): "
+                             "recording stops here, the loop runs on; eclips_analyze recovers what was written")
+        self.get_logger().error(self.last_message)
+        now_ns = time.time_ns()
+        self.emit(Event(EventKind.WRITE_FAILED, now_ns, reporter=self.get_name(), span_start_ns=now_ns,
+                        message=self.last_message))
 
     def close(self) -> None:
         """Finish the bag and log what went into it."""
@@ -140,9 +202,13 @@ class RecorderNode(LoopNode):
         self.recorder.close()
         written = sum(c.written for c in self.recorder.counters.values())
         failed, lost = self.recorder.total_failed, self.recorder.total_lost
+        summary = f"{written} messages written, {failed} failed, {lost} frames never reached the recorder"
+        if not self.recorder.finished:
+            self.get_logger().error(f"bag {self.recorder.path} NOT finished ({self.recorder.write_error}): "
+                                    f"{summary}; eclips_analyze recovers its complete chunks")
+            return
         log = self.get_logger().warning if failed or lost else self.get_logger().info
-        log(f"bag {self.recorder.path} finished: {written} messages written, {failed} failed, "
-            f"{lost} frames never reached the recorder")
+        log(f"bag {self.recorder.path} finished: {summary}")
 
     def destroy_node(self):
         self.close()

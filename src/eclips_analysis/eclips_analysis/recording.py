@@ -6,8 +6,10 @@ one ``.mcap`` with profile ``ros2``, zstd chunk compression, message definitions
 and ``offered_qos_profiles`` per channel). The run configuration (parameter YAML,
 seeds, package versions, git commit) goes into rosbag2's ``custom_data``.
 
-A killed writer leaves an MCAP without summary or ``metadata.yaml``, which
-rosbag2 and rosbags refuse. Two things make such a bag recoverable:
+A killed writer, or one whose disk filled up (the first failed write closes
+the file where it is: a file with a torn record in its middle could not be read
+past it), leaves an MCAP without summary or ``metadata.yaml``, which rosbag2 and
+rosbags refuse. Two things make such a bag recoverable:
 
 - the pending chunk is closed and flushed to the OS every ``flush_interval_s``,
   so a SIGKILL loses at most that much data (the page cache survives the process);
@@ -19,6 +21,7 @@ rosbag2 and rosbags refuse. Two things make such a bag recoverable:
 """
 from __future__ import annotations
 
+import contextlib
 import enum
 import json
 import os
@@ -46,6 +49,8 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
 from eclips_disturbance.bags import make_typestore
+
+from .loop_events import FrameGaps, LoopEvent
 
 RUN_INFO_FILENAME = "run_info.json"
 METADATA_FILENAME = "metadata.yaml"
@@ -92,7 +97,8 @@ class TopicSpec:
     counts_frames : bool
         The message starts with a ``std_msgs/Header`` followed by a ``uint64``
         frame counter (every eclips_msgs loop message): jumps in it are counted
-        as lost frames (``TopicCounters.lost``).
+        as lost frames (``TopicCounters.lost``) and reported as FRAME_GAP events
+        (:meth:`RunRecorder.take_frame_gaps`).
     """
 
     topic: str
@@ -241,6 +247,10 @@ class RunRecorder:
     Use as a context manager, or call :meth:`open` and :meth:`close`. A failed
     write is counted per topic (``counters[topic].failed``) and reported by
     :meth:`offer`'s result with the error in ``last_error``; it never raises.
+    The first I/O error (disk full, file too large) closes the bag file where it
+    is (``write_error`` says why): the messages of the chunk it was writing are
+    counted failed instead of written, every later message is counted failed,
+    and the file is left for :func:`recover_bag`.
 
     Parameters
     ----------
@@ -257,11 +267,13 @@ class RunRecorder:
         Longest time a written message stays in memory; bounds what a SIGKILL loses.
     compress : bool
         zstd chunk compression (rosbag2's ``storage`` mode for MCAP).
+    reporter : str
+        Name given as ``reporter`` of the FRAME_GAP events.
     """
 
     def __init__(self, path: str | Path, topics: Sequence[TopicSpec], *,
                  custom_data: Mapping[str, str] | None = None, typestore: Typestore | None = None,
-                 flush_interval_s: float = 1.0, compress: bool = True):
+                 flush_interval_s: float = 1.0, compress: bool = True, reporter: str = "recorder"):
         if not topics:
             raise ValueError("RunRecorder needs at least one topic")
         if len({t.topic for t in topics}) != len(topics):
@@ -278,6 +290,9 @@ class RunRecorder:
         self.counters = {t: TopicCounters() for t in self.topics}
         self.gaps: list[Gap] = []
         self.last_error = ""
+        self.write_error = ""
+        self._frame_gaps = FrameGaps(reporter)
+        self._new_frame_gaps: list[LoopEvent] = []
         self._writer: Writer | None = None
         self._connections = {}
         self._next_flush_s = 0.0
@@ -290,6 +305,8 @@ class RunRecorder:
         ------
         FileExistsError
             If the bag directory exists already.
+        OSError
+            If it cannot be created or written.
         """
         if self.path.exists():
             raise FileExistsError(f"bag path {self.path} exists already")
@@ -308,17 +325,31 @@ class RunRecorder:
         self._write_run_info()
         # Schemas and channels sit in the first chunk: flush them at once.
         self.flush()
+        if self.write_error:
+            raise OSError(f"bag {self.path} cannot be written: {self.write_error}")
         return self
 
     def close(self) -> None:
-        """Finish the bag: last chunk, summary, ``metadata.yaml`` with counters and gaps."""
+        """Finish the bag: last chunk, summary, ``metadata.yaml`` with counters and gaps.
+
+        Never raises for I/O: a bag that cannot be finished (see ``write_error``)
+        is left without ``metadata.yaml``, for :func:`recover_bag`.
+        """
         if self._writer is None:
             return
-        writer, self._writer = self._writer, None
-        for key, value in self._final_custom_data().items():
-            writer.set_custom_data(key, value)
-        writer.close()
-        self._write_run_info()
+        if not self.write_error:
+            for key, value in self._final_custom_data().items():
+                self._writer.set_custom_data(key, value)
+            try:
+                self._writer.close()
+            except OSError as error:
+                self._fail(error)
+                # rosbags writes metadata.yaml last; a torn one must not pass for a finished bag.
+                with contextlib.suppress(OSError):
+                    (self.path / METADATA_FILENAME).unlink(missing_ok=True)
+        self._writer = None
+        with contextlib.suppress(OSError):  # the disk may be full: the bag says it is unfinished anyway
+            self._write_run_info()
 
     def __enter__(self) -> RunRecorder:
         return self.open()
@@ -330,6 +361,11 @@ class RunRecorder:
     @property
     def is_open(self) -> bool:
         return self._writer is not None
+
+    @property
+    def finished(self) -> bool:
+        """Closed with its summary and ``metadata.yaml``."""
+        return self._writer is None and not self.write_error and (self.path / METADATA_FILENAME).is_file()
 
     # -- writing ----------------------------------------------------------
     def offer(self, topic: str, timestamp_ns: int, data: bytes | memoryview) -> WriteResult:
@@ -349,41 +385,84 @@ class RunRecorder:
             return WriteResult.FAILED
         counters.received += 1
         if self.topics[topic].counts_frames:
-            self._count_frames(counters, data)
+            self._count_frames(topic, counters, data, int(timestamp_ns))
         if (counters.received - 1) % self.topics[topic].decimation:
             counters.decimated += 1
             return WriteResult.DECIMATED
         try:
             if self._writer is None:
                 raise RuntimeError(f"bag {self.path} is not open")
+            if self.write_error:
+                raise RuntimeError(f"bag {self.path} failed earlier ({self.write_error})")
             self._writer.write(self._connections[topic], int(timestamp_ns), data)
-            if time.monotonic() >= self._next_flush_s:
-                self.flush()
-        except Exception as error:  # any failure (disk full, closed bag) must be counted, not raised
+        except OSError as error:
+            # The message went into the chunk that could not be written: _fail counts it failed with the chunk.
+            counters.written += 1
+            self._fail(error)
+        except Exception as error:  # any failure (closed bag, bad data) must be counted, not raised
             counters.failed += 1
             self.last_error = f"{topic}: {type(error).__name__}: {error}"
             return WriteResult.FAILED
-        counters.written += 1
+        else:
+            counters.written += 1
+            if time.monotonic() >= self._next_flush_s:
+                self.flush()
+        if self.write_error:
+            self.last_error = f"{topic}: {self.write_error}"
+            return WriteResult.FAILED
         return WriteResult.WRITTEN
 
-    @staticmethod
-    def _count_frames(counters: TopicCounters, data) -> None:
+    def _count_frames(self, topic: str, counters: TopicCounters, data, timestamp_ns: int) -> None:
         try:
             frame = frame_counter(data)
         except (struct.error, IndexError):
             return  # too short to hold a header: the write reports it if it matters
-        if counters.last_frame >= 0 and frame > counters.last_frame + 1:
-            counters.lost += frame - counters.last_frame - 1
+        gap = self._frame_gaps.frame(topic, frame, timestamp_ns)
+        if gap is not None:
+            counters.lost += gap.missing_frames
+            self._new_frame_gaps.append(gap)
         counters.last_frame = max(counters.last_frame, frame)
 
+    def take_frame_gaps(self) -> list[LoopEvent]:
+        """The FRAME_GAP events found since the last call (jumps of a frame counter)."""
+        gaps, self._new_frame_gaps = self._new_frame_gaps, []
+        return gaps
+
     def flush(self) -> None:
-        """Close the pending chunk and hand it to the OS, so that a kill cannot lose it."""
+        """Close the pending chunk and hand it to the OS, so that a kill cannot lose it.
+
+        An I/O error closes the bag file (see the class docstring) instead of raising.
+        """
+        if self._writer is None or self.write_error:
+            return
         storage = self._writer.storage
-        # rosbags closes a chunk only at 1 MiB; closing it early costs a chunk index entry.
-        if storage.chunk.bio.tell():
-            storage.close_chunk()
-        storage.bio.flush()
+        try:
+            # rosbags closes a chunk only at 1 MiB; closing it early costs a chunk index entry.
+            if storage.chunk.bio.tell():
+                storage.close_chunk()
+            storage.bio.flush()
+        except OSError as error:
+            self._fail(error)
+            return
         self._next_flush_s = time.monotonic() + self.flush_interval_s
+
+    def _fail(self, error: OSError) -> None:
+        """Stop writing after an I/O error: the file keeps what reached it, recover_bag reads that.
+
+        Writing on would put whole records after a torn one, which no reader gets
+        past, and keep the unwritable chunk growing in memory.
+        """
+        self.write_error = f"{type(error).__name__}: {error}"
+        storage = self._writer.storage
+        if storage is not None:
+            # rosbags resets the pending chunk only once it is written: what it holds never reached the file.
+            by_id = {c.id: t for t, c in self._connections.items()}
+            for connection_id, messages in storage.chunk.msgs.items():
+                counters = self.counters[by_id[connection_id]]
+                counters.written -= len(messages)
+                counters.failed += len(messages)
+        with contextlib.suppress(OSError):  # closing flushes the file buffer, which fails the same way
+            self._writer.abort()
 
     def mark_gap(self, start_ns: int, end_ns: int, reason: str, topics: Sequence[str] = ()) -> Gap:
         """Record that data between ``start_ns`` and ``end_ns`` is missing or invalid.
@@ -421,7 +500,8 @@ class RunRecorder:
         return data
 
     def _write_run_info(self) -> None:
-        info = {"custom_data": self._final_custom_data(), "finalized": not self.is_open}
+        info = {"custom_data": self._final_custom_data(), "finalized": self.finished,
+                "write_error": self.write_error}
         tmp = self.path / (RUN_INFO_FILENAME + ".tmp")
         tmp.write_text(json.dumps(info, indent=1), "utf8")
         tmp.replace(self.path / RUN_INFO_FILENAME)

@@ -3,12 +3,13 @@
 Layout of the output folder::
 
     summary.json            every run's numbers (SI units, see the key names)
-    report.md               one section per run, linking the plots
+    report.md               one section per run, linking the plots, with the run's loop events
     comparison_psd.png      total residual PSD of every run (two runs or more)
     <run>/psd.png           Welch PSDs before/after correction, total and per mode
-    <run>/residual.png      residual (and RTC estimate) vs time, per mode and total
+    <run>/residual.png      residual (and RTC estimate) vs time, per mode and total; missing
+                            frames shaded, node events as vertical lines
     <run>/contrast.png      dark-hole mean normalized intensity vs time
-    <run>/series.npz        the arrays behind the plots
+    <run>/series.npz        the arrays behind the plots (NaN on frames without data, see ``valid``)
 """
 from __future__ import annotations
 
@@ -25,6 +26,11 @@ import numpy as np  # noqa: E402
 
 PM_PER_M = 1e12
 _MAX_MODES_PLOTTED = 6
+# Rows of the report's event table; summary.json holds every event.
+_MAX_EVENT_ROWS = 50
+# Line style of each node event on the time plots (frame gaps are shaded from the data instead).
+_EVENT_STYLES = {"NODE_SILENT": dict(color="C3", ls="--"), "NODE_BACK": dict(color="C2", ls="--"),
+                 "NODE_STOPPED": dict(color="0.4", ls=":"), "WRITE_FAILED": dict(color="k", ls="-.")}
 
 
 def _json_safe(value):
@@ -42,7 +48,7 @@ def _json_safe(value):
 
 def _modes_plotted(analysis) -> list[int]:
     """The modes with the largest residual rms (all of them when few)."""
-    rms = np.sqrt(np.mean(analysis.residual_m ** 2, axis=0))
+    rms = np.sqrt(np.nanmean(analysis.residual_m ** 2, axis=0))
     return sorted(np.argsort(rms)[::-1][:_MAX_MODES_PLOTTED].tolist())
 
 
@@ -77,6 +83,23 @@ def _clip_dynamic_range(ax, decades: float = 10.0) -> None:
         ax.set_ylim(top * 10.0 ** -decades, top * 3)
 
 
+def _mark_gaps_and_events(ax, analysis) -> None:
+    """Shade the frames without residual data; draw the node events as labelled vertical lines."""
+    for i, span in enumerate(analysis.summary["series"]["residual"]["missing_spans"]):
+        ax.axvspan(span["start_s"], span["end_s"], color="0.85", zorder=0,
+                   label="no data (left out)" if i == 0 else None)
+    labelled = set()
+    for event in analysis.summary["events"]:
+        style = _EVENT_STYLES.get(event["kind"])
+        if style is None:
+            continue
+        label = event["kind"].lower().replace("_", " ")
+        ax.axvline(event["time_s"], lw=1.0, **style, label=None if label in labelled else label)
+        labelled.add(label)
+        ax.annotate(event["node_name"], (event["time_s"], 1.0), xycoords=("data", "axes fraction"),
+                    rotation=90, va="top", ha="right", fontsize="x-small", color=style["color"])
+
+
 def plot_residual(analysis, path: Path) -> None:
     fig, (ax_modes, ax_total) = plt.subplots(2, 1, figsize=(11, 6.5), sharex=True)
     for i in _modes_plotted(analysis):
@@ -90,13 +113,14 @@ def plot_residual(analysis, path: Path) -> None:
     ax_modes.legend(fontsize="small", ncol=3)
     ax_total.plot(analysis.time_s, np.sqrt((analysis.residual_m ** 2).sum(axis=1)) * PM_PER_M, lw=0.8,
                   color="C3", label="true residual")
-    if analysis.disturbance_m is not None and len(analysis.disturbance_m) == len(analysis.time_s):
+    if analysis.disturbance_m is not None:
         ax_total.plot(analysis.time_s, np.sqrt((analysis.disturbance_m ** 2).sum(axis=1)) * PM_PER_M,
                       lw=0.8, color="0.5", label="disturbance")
     ax_total.set(xlabel="time [s]", ylabel="wavefront [pm rms]", title="total over the modes")
-    ax_total.legend()
     for ax in (ax_modes, ax_total):
+        _mark_gaps_and_events(ax, analysis)
         ax.grid(True, alpha=0.3)
+    ax_total.legend(fontsize="small")
     save_figure(fig, path)
 
 
@@ -117,6 +141,7 @@ def plot_contrast(analysis, path: Path) -> None:
     ax.set(xlabel="time [s]", ylabel="mean dark-hole normalized intensity",
            title=f"{analysis.name}: {analysis.contrast_model_label}")
     ax.title.set_fontsize("small")
+    _mark_gaps_and_events(ax, analysis)
     ax.legend(fontsize="small")
     ax.grid(True, which="both", alpha=0.3)
     save_figure(fig, path)
@@ -147,8 +172,13 @@ def _run_section(analysis, files: dict) -> str:
                   f"from the complete chunks ({s['recovered']['stopped_by']}).", ""]
     info = s["series"]["residual"]
     if info["missing_frames"] or info["duplicate_frames"] or info["frames_in_gaps"]:
-        lines += [f"**Data quality**: {info['missing_frames']} missing residual frames (interpolated), "
-                  f"{info['duplicate_frames']} duplicates, {info['frames_in_gaps']} in marked gaps.", ""]
+        spans = ", ".join(f"{g['first_frame']}..{g['last_frame']} ({g['start_s']:.3g}-{g['end_s']:.3g} s)"
+                          for g in info["missing_spans"][:10])
+        more = f" and {len(info['missing_spans']) - 10} more" if len(info["missing_spans"]) > 10 else ""
+        lines += [f"**Data quality**: {info['missing_frames']} residual frames without data (left out, "
+                  f"not interpolated; frames {spans}{more}), {info['duplicate_frames']} duplicates, "
+                  f"{info['frames_in_gaps']} in marked gaps. PSDs: {s['welch']['method']} "
+                  f"({s['welch']['segments']} runs, {s['welch']['frames']} frames).", ""]
     if not s["has_config"]:
         lines += ["The bag holds no run configuration.", ""]
     lines += ["| quantity | value |", "|---|---|",
@@ -183,7 +213,39 @@ def _run_section(analysis, files: dict) -> str:
               f"![contrast]({files['contrast']})", ""]
     if s["gaps"]:
         lines += [f"Marked gaps: {len(s['gaps'])}: " + "; ".join(g["reason"] for g in s["gaps"]), ""]
+    lines += _events_section(s["events"])
     return "\n".join(lines)
+
+
+def _events_section(events) -> list[str]:
+    """The loop events of a run: a table (times on the plots' axis) and the frame gaps by topic.
+
+    Every node and write event is listed; frame gaps, which best-effort frame
+    topics of a loaded machine may have by the hundred, fill the rest of the
+    table largest first, and the table by topic counts them all.
+    """
+    if not events:
+        return ["Loop events: none recorded.", ""]
+    gaps = [e for e in events if e["kind"] == "FRAME_GAP"]
+    others = [e for e in events if e["kind"] != "FRAME_GAP"]
+    room = max(0, _MAX_EVENT_ROWS - len(others))
+    largest = sorted(gaps, key=lambda e: e["first_missing_frame"] - e["last_missing_frame"])[:room]
+    shown = sorted(others + largest, key=lambda e: e["stamp_ns"])
+    lines = [f"### Loop events ({len(events)})", "",
+             "| time [s] | event | node | topic | missing frames | message |", "|---|---|---|---|---|---|"]
+    for e in shown:
+        frames = f"{e['first_missing_frame']}..{e['last_missing_frame']}" if e["kind"] == "FRAME_GAP" else ""
+        message = e["message"].replace("|", "/")
+        lines.append(f"| {e['time_s']:.3f} | {e['kind']} | {e['node_name']} | {e['topic']} | {frames} | {message} |")
+    if len(shown) < len(events):
+        lines.append(f"| | {len(events) - len(shown)} smaller frame gaps in summary.json | | | | |")
+    if gaps:
+        lines += ["", "| topic | frame gaps | frames missing |", "|---|---|---|"]
+        for topic in sorted({e["topic"] for e in gaps}):
+            on_topic = [e for e in gaps if e["topic"] == topic]
+            missing = sum(e["last_missing_frame"] - e["first_missing_frame"] + 1 for e in on_topic)
+            lines.append(f"| {topic} | {len(on_topic)} | {missing} |")
+    return lines + [""]
 
 
 def write_outputs(analyses, output_dir) -> dict:
@@ -206,7 +268,8 @@ def write_outputs(analyses, output_dir) -> dict:
         plot_psd(analysis, out / files["psd"])
         plot_residual(analysis, out / files["residual"])
         plot_contrast(analysis, out / files["contrast"])
-        arrays = {"time_s": analysis.time_s, "residual_m": analysis.residual_m, "f_hz": analysis.f_hz,
+        arrays = {"time_s": analysis.time_s, "valid": analysis.valid, "residual_m": analysis.residual_m,
+                  "f_hz": analysis.f_hz,
                   "psd_residual_m2_per_hz": analysis.psd_residual_m2_per_hz,
                   "contrast_per_frame": analysis.contrast_per_frame}
         if analysis.psd_disturbance_m2_per_hz is not None:

@@ -3,6 +3,12 @@
 A run (the loop supervisor, or one test session) takes a domain id no other live
 run on this machine holds: it locks ``<tmp>/eclips-domains/<id>.lock`` with
 ``flock`` for its lifetime, so the lock vanishes with the process even on SIGKILL.
+
+Its processes also announce a 2 s DDS participant lease instead of Fast DDS's
+20 s: a SIGKILLed node stays matched until its lease expires, and the reliable
+publishers feeding it were seen to block for 3 s to over 40 s meanwhile (a
+killed WFS stalled the telescope); with 2 s the loop and a restarted node go on
+at once.
 """
 from __future__ import annotations
 
@@ -17,6 +23,25 @@ from pathlib import Path
 DOMAIN_IDS = range(1, 102)
 _held = []
 
+LEASE_PROFILE_XML = """<?xml version="1.0" encoding="UTF-8" ?>
+<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <profiles>
+    <participant profile_name="eclips_short_lease" is_default_profile="true">
+      <rtps><builtin><discovery_config>
+        <leaseDuration><sec>2</sec></leaseDuration>
+        <leaseAnnouncement><nanosec>500000000</nanosec></leaseAnnouncement>
+      </discovery_config></builtin></rtps>
+    </participant>
+  </profiles>
+</dds>
+"""
+
+
+def _lock_dir() -> Path:
+    path = Path(tempfile.gettempdir()) / "eclips-domains"
+    path.mkdir(exist_ok=True)
+    return path
+
 
 def allocate_domain_id(seed: int | None = None) -> int:
     """Lock and return a free ROS domain id, held until this process exits.
@@ -26,8 +51,7 @@ def allocate_domain_id(seed: int | None = None) -> int:
     RuntimeError
         If every id in :data:`DOMAIN_IDS` is held by another run.
     """
-    lock_dir = Path(tempfile.gettempdir()) / "eclips-domains"
-    lock_dir.mkdir(exist_ok=True)
+    lock_dir = _lock_dir()
     candidates = list(DOMAIN_IDS)
     random.Random(seed if seed is not None else os.getpid()).shuffle(candidates)
     for domain_id in candidates:
@@ -43,8 +67,18 @@ def allocate_domain_id(seed: int | None = None) -> int:
 
 
 def isolated_environment(domain_id: int, base: dict | None = None) -> dict:
-    """Environment for child processes: localhost-only discovery on ``domain_id``."""
+    """Environment for child processes: localhost-only discovery on ``domain_id``, short lease.
+
+    A Fast DDS profile file the caller's environment already names is kept.
+    """
     env = dict(os.environ if base is None else base)
     env["ROS_DOMAIN_ID"] = str(domain_id)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    if not env.get("FASTRTPS_DEFAULT_PROFILES_FILE") and not env.get("FASTDDS_DEFAULT_PROFILES_FILE"):
+        profile = _lock_dir() / "fastdds_short_lease.xml"
+        if not profile.exists() or profile.read_text() != LEASE_PROFILE_XML:
+            tmp = profile.with_name(f"{profile.name}.{os.getpid()}")
+            tmp.write_text(LEASE_PROFILE_XML)
+            os.replace(tmp, profile)
+        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(profile)
     return env

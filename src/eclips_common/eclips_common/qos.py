@@ -20,6 +20,8 @@ TOPIC_RECONSTRUCTED = "/rtc/residual"
 TOPIC_COMMAND = "/rtc/command"
 TOPIC_DM_SURFACE = "/dm/surface"
 TOPIC_STATUS = "/eclips/status"
+#: Loop events (eclips_msgs/LoopEvent): frame gaps, silent or restarted nodes, write failures.
+TOPIC_EVENTS = "/eclips/events"
 
 #: Every loop topic with its eclips_msgs type and whether it carries full frames
 #: (large: recorded decimated) or vectors (small: recorded at full rate).
@@ -32,4 +34,5 @@ LOOP_TOPICS = {
     TOPIC_RECONSTRUCTED: ("eclips_msgs/msg/ModalVector", "small"),
     TOPIC_COMMAND: ("eclips_msgs/msg/DmCommand", "small"),
     TOPIC_STATUS: ("eclips_msgs/msg/LoopStatus", "small"),
+    TOPIC_EVENTS: ("eclips_msgs/msg/LoopEvent", "small"),
 }

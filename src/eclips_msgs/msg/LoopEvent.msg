@@ -1,0 +1,18 @@
+# Something the loop did that its data must be read with: frames that never
+# arrived, a node that fell silent, stopped or came back, a bag that could not
+# be written. Published on /eclips/events by the recorder (and written into its bag).
+std_msgs/Header header            # stamp: time the event was detected (wall clock)
+uint8 kind                        # one of the constants below
+uint8 FRAME_GAP=0
+uint8 NODE_SILENT=1
+uint8 NODE_BACK=2
+uint8 NODE_STOPPED=3
+uint8 WRITE_FAILED=4
+string reporter                   # node that detected the event
+string node_name                  # NODE_SILENT, NODE_BACK, NODE_STOPPED: the node concerned, else empty
+string topic                      # FRAME_GAP: the topic with missing frames, else empty
+uint64 first_missing_frame        # FRAME_GAP: first frame index that never arrived
+uint64 last_missing_frame         # FRAME_GAP: last frame index that never arrived
+uint64 span_start_ns              # start of the span without data [ns since epoch]: receive time of the last message or status before it
+uint64 span_end_ns                # end of the span [ns since epoch]: receive time of the first message or status after it; 0 while it lasts
+string message                    # what happened, in words
