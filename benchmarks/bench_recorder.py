@@ -40,7 +40,7 @@ from eclips_analysis.recording import KEY_COUNTERS, TopicSpec, eclips_typestore,
 from eclips_bringup.nodes import executable_path
 from eclips_common.isolation import allocate_domain_id, isolated_environment
 from eclips_common.msgconv import to_float64_field
-from eclips_common.qos import (LOOP_QOS, LOOP_TOPICS, TOPIC_COMMAND, TOPIC_DM_SURFACE, TOPIC_OPD,
+from eclips_common.qos import (LOOP_TOPICS, TOPIC_COMMAND, TOPIC_DM_SURFACE, TOPIC_OPD,
                                TOPIC_RECONSTRUCTED, TOPIC_TRUE_DISTURBANCE, TOPIC_TRUE_RESIDUAL,
                                TOPIC_WFS_IMAGE)
 from eclips_msgs.msg import DmCommand, DmSurface, ModalVector, OpdFrame, WfsFrame
@@ -86,7 +86,7 @@ def run_recorder(args, workdir: Path) -> dict:
     recorder = subprocess.Popen(command, env=isolated_environment(domain_id), start_new_session=True)
     rclpy.init()
     node = Node("bench_publisher")
-    pubs = {t: node.create_publisher(cls, t, LOOP_QOS) for t, cls in (
+    pubs = {t: node.create_publisher(cls, t, topic_qos(t)) for t, cls in (
         (TOPIC_TRUE_RESIDUAL, ModalVector), (TOPIC_TRUE_DISTURBANCE, ModalVector),
         (TOPIC_RECONSTRUCTED, ModalVector), (TOPIC_COMMAND, DmCommand), (TOPIC_OPD, OpdFrame),
         (TOPIC_WFS_IMAGE, WfsFrame), (TOPIC_DM_SURFACE, DmSurface))}

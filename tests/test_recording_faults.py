@@ -22,7 +22,7 @@ from eclips_analysis.recording import (RUN_INFO_FILENAME, RunRecorder, TopicSpec
                                        recover_bag)
 from eclips_bringup.loop import run_loop
 from eclips_bringup.monitor import StatusMonitor
-from eclips_bringup.nodes import LOOP_NODES, RECORDER, executable_path
+from eclips_bringup.nodes import LOOP_NODES, RECORDED_LOOP, executable_path
 from eclips_bringup.prepare import RunSpec, prepare_run
 from eclips_bringup.supervisor import Supervisor
 from eclips_common.isolation import allocate_domain_id, isolated_environment
@@ -247,7 +247,7 @@ def test_a_killed_wfs_reads_back_as_a_gap_in_the_record(prepared_run):
     domain_id = allocate_domain_id()
     env = isolated_environment(domain_id)
     # A loaded machine may need more than the default 5 s to stop a node: a kill would leave the bag unfinished.
-    supervisor = Supervisor(LOOP_NODES + (RECORDER,), str(params_file), env, stop_timeout_s=30.0)
+    supervisor = Supervisor(RECORDED_LOOP, str(params_file), env, stop_timeout_s=30.0)
     monitor = StatusMonitor(domain_id)
     # What other tools see: the events as the recorder publishes them.
     published = []
@@ -345,7 +345,7 @@ def test_run_loop_runs_on_without_the_recorder(fake_nodes, monkeypatch, capfd):
     params, starts = fake_nodes
     monkeypatch.setenv("FAKE_EXITS", "recorder=2")
     started_s = time.monotonic()
-    status = run_loop(str(params), wall_time_s=4.0, domain_id=allocate_domain_id(), nodes=LOOP_NODES + (RECORDER,))
+    status = run_loop(str(params), wall_time_s=4.0, domain_id=allocate_domain_id(), nodes=RECORDED_LOOP)
     output = "".join(capfd.readouterr())
     assert status == 1 and time.monotonic() - started_s > 4.0, output
     assert "WARNING: recorder exited with status 2 during the run; the loop runs on" in output
@@ -361,7 +361,7 @@ def test_run_loop_ends_when_a_loop_node_exits(fake_nodes, monkeypatch, capfd):
     monkeypatch.setenv("FAKE_EXITS", "recorder=2 wfs=1")
     started_s = time.monotonic()
     status = run_loop(str(params), wall_time_s=60.0, domain_id=allocate_domain_id(),
-                      nodes=LOOP_NODES + (RECORDER,))
+                      nodes=RECORDED_LOOP)
     output = "".join(capfd.readouterr())
     assert status == 1 and time.monotonic() - started_s < 30.0, output
     assert "node(s) exited during the run: {'wfs': 1}" in output

@@ -37,7 +37,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 
 from eclips_common.node import LoopNode, run_node
 from eclips_common.params import Param, ParameterError, declare_parameters
-from eclips_common.qos import LOOP_QOS, LOOP_TOPICS, STATUS_QOS, TOPIC_EVENTS, TOPIC_STATUS
+from eclips_common.qos import LOOP_QOS, LOOP_TOPICS, STATUS_QOS, TOPIC_EVENTS, TOPIC_STATUS, VECTOR_QOS
 from eclips_msgs.msg import LoopEvent, LoopStatus
 
 from .loop_events import EventKind, NodeLiveness
@@ -64,8 +64,10 @@ UNCOUNTED_TOPICS = (TOPIC_STATUS, TOPIC_EVENTS)
 
 
 def topic_qos(topic: str) -> QoSProfile:
-    """QoS the loop publishes ``topic`` with (telemetry is best effort)."""
-    return STATUS_QOS if topic == TOPIC_STATUS else LOOP_QOS
+    """QoS the loop publishes ``topic`` with."""
+    if topic == TOPIC_STATUS:
+        return STATUS_QOS
+    return VECTOR_QOS if LOOP_TOPICS[topic][1] == "small" and topic != TOPIC_EVENTS else LOOP_QOS
 
 
 def subscription_qos(topic: str, size: str, depth: int) -> QoSProfile:
@@ -135,6 +137,19 @@ class RecorderNode(LoopNode):
                                      raw=True)
         self.get_logger().info(f"recording {len(specs)} topics into {path} "
                                f"(large topics 1 in {p['large_topic_decimation']})")
+
+    def drain(self, executor, idle_s: float = 0.2, limit_s: float = 3.0) -> None:
+        """Write what is still queued when the stop comes, until nothing arrives for ``idle_s``.
+
+        At 1 kHz the recorder's callbacks run up to a few hundred messages behind
+        delivery; stopping at once would lose the run's last frames.
+        """
+        deadline_s = time.monotonic() + limit_s
+        last_count, last_change_s = self.received, time.monotonic()
+        while time.monotonic() < deadline_s and time.monotonic() - last_change_s < idle_s:
+            executor.spin_once(timeout_sec=idle_s / 4)
+            if self.received != last_count:
+                last_count, last_change_s = self.received, time.monotonic()
 
     def on_message(self, topic: str, data: bytes) -> None:
         started = time.perf_counter()

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 from .loop import add_run_arguments, run_loop, spec_from_arguments
-from .nodes import LOOP_NODES, RECORDER
+from .nodes import RECORDED_LOOP
 
 
 def main(argv=None) -> int:
@@ -26,7 +26,7 @@ def main(argv=None) -> int:
     spec = spec_from_arguments(args)
     run_dir = (args.run_dir or Path("runs") / spec.name()).resolve()
     params_file = prepare_run(spec, run_dir, args.bags_dir, args.cache_dir)
-    status = run_loop(str(params_file), nodes=LOOP_NODES + (RECORDER,))
+    status = run_loop(str(params_file), nodes=RECORDED_LOOP)
     if status != 0:
         return status
     return analyze([str(run_dir / "bag"), "--output-dir", str(run_dir / "report")])

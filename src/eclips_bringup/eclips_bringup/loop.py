@@ -27,7 +27,7 @@ import yaml
 from eclips_common.isolation import allocate_domain_id, isolated_environment
 
 from .monitor import StatusMonitor
-from .nodes import LOOP_NODES, RECORDER
+from .nodes import LOOP_NODES, RECORDED_LOOP, RECORDER
 from .supervisor import Supervisor
 
 #: Nodes whose exit does not end a run.
@@ -177,7 +177,7 @@ def main(argv=None) -> int:
     except (ValueError, OSError) as exc:
         print(f"eclips_loop: error: {exc}", file=sys.stderr)
         return 2
-    nodes = LOOP_NODES + ((RECORDER,) if spec.record else ())
+    nodes = RECORDED_LOOP if spec.record else LOOP_NODES
     return run_loop(str(params_file), args.wall_time_s, args.domain_id, nodes)
 
 

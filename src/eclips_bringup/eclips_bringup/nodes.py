@@ -21,6 +21,10 @@ LOOP_NODES = (
     NodeSpec("eclips_disturbance", "telescope_node", "telescope"),
 )
 RECORDER = NodeSpec("eclips_analysis", "recorder_node", "recorder")
+# The supervisor stops nodes in the reverse of their start order: the recorder
+# starts first and stops last, so the bag holds the loop's last frames and the
+# final status of every node.
+RECORDED_LOOP = (RECORDER,) + LOOP_NODES
 
 
 def executable_path(package: str, executable: str) -> str:

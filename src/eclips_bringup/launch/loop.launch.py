@@ -14,7 +14,7 @@ from launch.actions import DeclareLaunchArgument
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
-from eclips_bringup.nodes import LOOP_NODES, RECORDER
+from eclips_bringup.nodes import RECORDED_LOOP
 
 
 def generate_launch_description():
@@ -25,4 +25,4 @@ def generate_launch_description():
                                description="ROS 2 parameter file for all loop nodes")]
         + [Node(package=spec.package, executable=spec.executable, name=spec.name,
                 parameters=[params_file], output="screen")
-           for spec in LOOP_NODES + (RECORDER,)])
+           for spec in RECORDED_LOOP])

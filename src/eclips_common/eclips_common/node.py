@@ -80,6 +80,9 @@ class LoopNode(Node):
         self.last_message = f"real-time action failed: {type(error).__name__}: {error}"
         self.get_logger().error(self.last_message, throttle_duration_sec=1.0)
 
+    def drain(self, executor) -> None:
+        """Called once a stop is requested, before the last status; nothing by default."""
+
     def destroy_node(self):
         if self._scheduler is not None:
             self._scheduler.stop()
@@ -161,6 +164,7 @@ def run_node(node_class, args=None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        node.drain(executor)
         node.state = "stopped"
         node.publish_status()
         node.times.save()

@@ -9,6 +9,13 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 LOOP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                       reliability=ReliabilityPolicy.RELIABLE)
+# Vectors (modal coefficients, commands) keep 1000 (1 s at 1 kHz) in the writer's
+# history: a reliable KEEP_LAST writer overwrites samples a stalled reader (the
+# recorder flushing a chunk) has not acknowledged yet, and with 100 the recorder
+# lost ~0.03 % of them at 1 kHz (benchmarks/bench_recorder.py). 1000 of them is
+# under 1 MB.
+VECTOR_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                        reliability=ReliabilityPolicy.RELIABLE)
 STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
                         reliability=ReliabilityPolicy.RELIABLE)
 

@@ -27,7 +27,7 @@ from eclips_common.node import LoopNode, run_node
 from eclips_common.params import (DELAY_FRAMES, NUM_MODES, PIXELS_ACROSS, RATE_HZ, TIMING, Param, ParameterError,
                                   declare_parameters, load_file)
 from eclips_common.qos import (LOOP_QOS, STATUS_QOS, TOPIC_COMMAND, TOPIC_RECONSTRUCTED, TOPIC_STATUS,
-                               TOPIC_WFS_IMAGE)
+                               TOPIC_WFS_IMAGE, VECTOR_QOS)
 from eclips_msgs.msg import DmCommand, LoopStatus, ModalVector, WfsFrame
 from eclips_wfs.calibration import Calibration
 
@@ -70,8 +70,8 @@ class RtcNode(LoopNode):
         self.last_wfs_index = -1
         self.last_command_m = np.zeros(self.rtc.num_modes)
         self.safe_command, self.divergence = self._build_safety()
-        self.cmd_pub = self.create_publisher(DmCommand, TOPIC_COMMAND, LOOP_QOS)
-        self.res_pub = self.create_publisher(ModalVector, TOPIC_RECONSTRUCTED, LOOP_QOS)
+        self.cmd_pub = self.create_publisher(DmCommand, TOPIC_COMMAND, VECTOR_QOS)
+        self.res_pub = self.create_publisher(ModalVector, TOPIC_RECONSTRUCTED, VECTOR_QOS)
         self.outputs = [self.cmd_pub]
         self.create_subscription(WfsFrame, TOPIC_WFS_IMAGE, self.on_image, LOOP_QOS)
         self.watchdog = None

@@ -26,7 +26,7 @@ from eclips_common.node import LoopNode, run_node
 from eclips_common.params import (BASIS_FILE, DELAY_FRAMES, GRID_SIZE_PX, PIXELS_ACROSS, RATE_HZ, TIMING, Param,
                                   ParameterError, declare_parameters, load_file)
 from eclips_common.qos import (LOOP_QOS, TOPIC_DM_SURFACE, TOPIC_OPD, TOPIC_TRUE_DISTURBANCE,
-                               TOPIC_TRUE_RESIDUAL, TOPIC_WFS_IMAGE)
+                               TOPIC_TRUE_RESIDUAL, TOPIC_WFS_IMAGE, VECTOR_QOS)
 from eclips_disturbance.pca import PcaBasis
 from eclips_disturbance.pupil import make_luvoir_a_pupil
 from eclips_msgs.msg import DmSurface, ModalVector, OpdFrame, WfsFrame
@@ -72,8 +72,8 @@ class WfsNode(LoopNode):
         self.dm_answered = -1
         self.last_image_window = (-np.inf, -np.inf)
         self.image_pub = self.create_publisher(WfsFrame, TOPIC_WFS_IMAGE, LOOP_QOS)
-        self.residual_pub = self.create_publisher(ModalVector, TOPIC_TRUE_RESIDUAL, LOOP_QOS)
-        self.disturbance_pub = self.create_publisher(ModalVector, TOPIC_TRUE_DISTURBANCE, LOOP_QOS)
+        self.residual_pub = self.create_publisher(ModalVector, TOPIC_TRUE_RESIDUAL, VECTOR_QOS)
+        self.disturbance_pub = self.create_publisher(ModalVector, TOPIC_TRUE_DISTURBANCE, VECTOR_QOS)
         self.outputs = [self.image_pub]
         self.create_subscription(OpdFrame, TOPIC_OPD, self.on_opd, LOOP_QOS)
         self.create_subscription(DmSurface, TOPIC_DM_SURFACE, self.on_dm, LOOP_QOS)
