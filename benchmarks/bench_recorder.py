@@ -1,6 +1,8 @@
 """Recorder CPU share and MB/s at 1 kHz, beside a bare rosbags Writer on the same bytes.
 
-Run: ``./eclips exec python benchmarks/bench_recorder.py [--duration-s 10] [--rate-hz 1000]``.
+Run: ``./eclips exec python benchmarks/bench_recorder.py [--duration-s 10] [--rate-hz 1000]``;
+with ``--loop``, the real loop in real time is recorded instead and every modal
+vector it published is looked for in the bag.
 
 This process publishes, at ``rate_hz``, the four small loop topics (three
 ModalVector of ``num_modes`` values, one DmCommand) and the three large ones
@@ -25,6 +27,7 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -160,6 +163,75 @@ def run_baseline(args, workdir: Path, wall_s: float) -> dict:
     return {"cpu_s": cpu_s, "elapsed_s": elapsed_s, "bytes": size, "share": cpu_s / wall_s}
 
 
+def run_recorded_loop(args, workdir: Path) -> int:
+    """The real loop in real time, recorded: every modal vector published must be in the bag.
+
+    The counts published are the final LoopStatus of the WFS (true residual and
+    disturbance, one each per exposed frame) and of the RTC (reconstructed
+    residual, one per frame it processed), as recorded in the bag itself.
+    """
+    from rosbags.highlevel import AnyReader
+
+    from eclips_bringup.prepare import RunSpec, prepare_run
+
+    spec = RunSpec(rate_hz=args.rate_hz, duration_s=args.duration_s, timing="realtime", grid_size_px=64,
+                   pixels_across=64, record=True, large_topic_decimation=args.decimation)
+    params = prepare_run(spec, workdir / "run", Path("bags"), Path("runs/cache"))
+    domain_id = allocate_domain_id()
+    # run_loop as eclips_loop runs a prepared, recorded run (a bare --params-file runs no recorder).
+    loop = subprocess.Popen([sys.executable, "-c", "import sys; from eclips_bringup.loop import run_loop; "
+                             "from eclips_bringup.nodes import RECORDED_LOOP; "
+                             f"sys.exit(run_loop({str(params)!r}, 0.0, {domain_id}, RECORDED_LOOP))"],
+                            start_new_session=True, stdout=subprocess.DEVNULL)
+    recorder_pid, samples = None, []
+    while loop.poll() is None:
+        time.sleep(0.25)
+        recorder_pid = recorder_pid or _node_pid("recorder", domain_id)
+        if recorder_pid:
+            try:
+                samples.append((time.monotonic(), cpu_seconds(recorder_pid)))
+            except OSError:  # it has just exited
+                pass
+    bag = workdir / "run" / "bag"
+    info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    counts = {t["topic_metadata"]["name"]: t["message_count"] for t in info["topics_with_message_count"]}
+    final = {}
+    with AnyReader([bag]) as reader:
+        for conn, _, raw in reader.messages([c for c in reader.connections if c.topic == "/eclips/status"]):
+            status = reader.deserialize(raw, conn.msgtype)
+            final[status.node_name] = status
+    published = {TOPIC_TRUE_RESIDUAL: final["wfs"].frames_processed,
+                 TOPIC_TRUE_DISTURBANCE: final["wfs"].frames_processed,
+                 TOPIC_RECONSTRUCTED: final["rtc"].frames_processed}
+    (t0, c0), (t1, c1) = samples[len(samples) // 10], samples[-1]
+    size_bytes = sum(f.stat().st_size for f in bag.glob("*.mcap"))
+    wall_s = info["duration"]["nanoseconds"] * 1e-9
+    print(f"bench_recorder --loop: the real loop, real time, {args.rate_hz:g} Hz, {args.duration_s:g} s, "
+          f"64 px WFS on a 64 px grid, recorder on (large topics 1/{args.decimation}); loop exit {loop.returncode}")
+    print(f"  loop          : telescope published {final['telescope'].frames_processed} frames; WFS exposed "
+          f"{final['wfs'].frames_processed} (lost {final['wfs'].frames_lost}), RTC processed "
+          f"{final['rtc'].frames_processed} (final RTC state {final['rtc'].state})")
+    for topic, n in published.items():
+        print(f"  {topic:<22}: {counts.get(topic, 0)} in the bag of {n} published "
+              f"({'all recorded' if counts.get(topic, 0) == n else 'MESSAGES MISSING'})")
+    print(f"  recorder      : reported {final['recorder'].frames_lost} frames it never received, "
+          f"{final['recorder'].frames_rejected} it could not write; CPU {100 * (c1 - c0) / (t1 - t0):5.1f} % of "
+          f"one core; {size_bytes / wall_s / 1e6:6.2f} MB/s into the bag")
+    return 0
+
+
+def _node_pid(name: str, domain_id: int) -> int | None:
+    """PID of the node process ``name`` running on ``domain_id``, if it has started."""
+    for entry in Path("/proc").iterdir():
+        try:
+            if (entry.name.isdigit() and f"__node:={name}".encode() in (entry / "cmdline").read_bytes()
+                    and f"ROS_DOMAIN_ID={domain_id}".encode() in (entry / "environ").read_bytes().split(b"\0")):
+                return int(entry.name)
+        except OSError:
+            continue
+    return None
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--duration-s", type=float, default=10.0)
@@ -167,8 +239,15 @@ def main(argv=None) -> int:
     parser.add_argument("--decimation", type=int, default=10, help="large_topic_decimation")
     parser.add_argument("--num-modes", type=int, default=50)
     parser.add_argument("--small-queue-depth", type=int, default=1000, help="recorder small_queue_depth")
+    parser.add_argument("--loop", action="store_true",
+                        help="record the real loop in real time instead of a synthetic publisher")
     args = parser.parse_args(argv)
     workdir = Path(tempfile.mkdtemp(prefix="bench_recorder_"))
+    if args.loop:
+        try:
+            return run_recorded_loop(args, workdir)
+        finally:
+            shutil.rmtree(workdir, ignore_errors=True)
     try:
         rec = run_recorder(args, workdir)
         base = run_baseline(args, workdir, rec["wall_s"])
