@@ -88,31 +88,6 @@ class CpuSampler:
         return shares
 
 
-class FinishWatch:
-    """Whether a run is over: the telescope has published its last frame and the DM has
-    received the command answering it, or has answered no new frame for ``settle_s``.
-
-    It follows the frame the DM last answered (``last_frame_index``), not how many
-    commands it processed: safe-state commands answer a frame again and would
-    count it twice.
-    """
-
-    def __init__(self, monitor, settle_s: float = 3.0):
-        self.monitor = monitor
-        self.settle_s = settle_s
-        self._dm_progress = (-1, time.monotonic())
-
-    def finished(self) -> bool:
-        telescope, dm = self.monitor.latest.get("telescope"), self.monitor.latest.get("dm")
-        if telescope is None or dm is None or telescope.state != "finished":
-            return False
-        now_s = time.monotonic()
-        if dm.last_frame_index != self._dm_progress[0]:
-            self._dm_progress = (dm.last_frame_index, now_s)
-        return (dm.last_frame_index >= telescope.frames_processed - 1
-                or now_s - self._dm_progress[1] > self.settle_s)
-
-
 def run_loop_once(args, pixels_across: int, rate_hz: float, duration_s: float, run_dir: Path,
                   domain_id: int, stop_on_loss: bool = False) -> dict:
     """Prepare and run the loop in real time once; return its statistics, CPU and node counters.
@@ -136,8 +111,9 @@ def run_loop_once(args, pixels_across: int, rate_hz: float, duration_s: float, r
     # A node killed at stop writes no time log: on a loaded machine 5 s was seen not to suffice.
     supervisor = Supervisor(LOOP_NODES, str(params_file), isolated_environment(domain_id),
                             stop_timeout_s=STOP_TIMEOUT_S)
+    # finished() follows the frame the DM last answered, not its command count:
+    # safe-state commands answer a frame again.
     monitor = StatusMonitor(domain_id)
-    watch = FinishWatch(monitor)
     started_s = time.monotonic()
     outcome = "finished"
     try:
@@ -145,7 +121,7 @@ def run_loop_once(args, pixels_across: int, rate_hz: float, duration_s: float, r
         sampler = CpuSampler({**{name: p.pid for name, p in supervisor.processes.items()},
                               "harness": os.getpid()})
         deadline_s = started_s + args.startup_timeout_s + 2.0 * duration_s
-        while not watch.finished():
+        while not monitor.finished():
             if supervisor.failed():
                 outcome = f"node(s) exited during the run: {supervisor.failed()}"
                 break

@@ -41,7 +41,7 @@ from rclpy.serialization import serialize_message
 from eclips_analysis.recorder_node import topic_qos
 from eclips_analysis.recording import KEY_COUNTERS, TopicSpec, eclips_typestore, qos_from_profile
 from eclips_bringup.nodes import executable_path
-from eclips_common.isolation import allocate_domain_id, isolated_environment
+from eclips_common.isolation import allocate_domain_id, isolated_environment, node_pids
 from eclips_common.msgconv import to_float64_field
 from eclips_common.qos import (LOOP_TOPICS, TOPIC_COMMAND, TOPIC_DM_SURFACE, TOPIC_OPD,
                                TOPIC_RECONSTRUCTED, TOPIC_TRUE_DISTURBANCE, TOPIC_TRUE_RESIDUAL,
@@ -186,7 +186,7 @@ def run_recorded_loop(args, workdir: Path) -> int:
     recorder_pid, samples = None, []
     while loop.poll() is None:
         time.sleep(0.25)
-        recorder_pid = recorder_pid or _node_pid("recorder", domain_id)
+        recorder_pid = recorder_pid or node_pids(domain_id).get("recorder")
         if recorder_pid:
             try:
                 samples.append((time.monotonic(), cpu_seconds(recorder_pid)))
@@ -218,18 +218,6 @@ def run_recorded_loop(args, workdir: Path) -> int:
           f"{final['recorder'].frames_rejected} it could not write; CPU {100 * (c1 - c0) / (t1 - t0):5.1f} % of "
           f"one core; {size_bytes / wall_s / 1e6:6.2f} MB/s into the bag")
     return 0
-
-
-def _node_pid(name: str, domain_id: int) -> int | None:
-    """PID of the node process ``name`` running on ``domain_id``, if it has started."""
-    for entry in Path("/proc").iterdir():
-        try:
-            if (entry.name.isdigit() and f"__node:={name}".encode() in (entry / "cmdline").read_bytes()
-                    and f"ROS_DOMAIN_ID={domain_id}".encode() in (entry / "environ").read_bytes().split(b"\0")):
-                return int(entry.name)
-        except OSError:
-            continue
-    return None
 
 
 def main(argv=None) -> int:

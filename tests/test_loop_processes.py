@@ -9,7 +9,7 @@ from rclpy.node import Node
 
 from eclips_bringup.composition import compose
 from eclips_bringup.prepare import RunSpec, prepare_run
-from eclips_common.isolation import allocate_domain_id
+from eclips_common.isolation import allocate_domain_id, node_pids
 from eclips_common.qos import LOOP_QOS, TOPIC_DM_SURFACE, TOPIC_OPD
 from eclips_msgs.msg import DmSurface, OpdFrame
 
@@ -52,22 +52,6 @@ def test_out_of_range_parameter_is_refused_by_name():
     assert "magnitude_v" in result.stderr
 
 
-def _loop_children(domain_id):
-    """PIDs of node processes running on ``domain_id``."""
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            cmdline = (entry / "cmdline").read_bytes()
-            environ = (entry / "environ").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if b"__node:=" in cmdline and f"ROS_DOMAIN_ID={domain_id}".encode() in environ:
-            pids.append(int(entry.name))
-    return pids
-
-
 @pytest.mark.parametrize("stop", ["finished", "sigint"])
 def test_loop_processes_start_and_stop_cleanly(small_run, stop):
     root, _ = small_run
@@ -86,13 +70,13 @@ def test_loop_processes_start_and_stop_cleanly(small_run, stop):
             lines.append(line)
             if "all 4 nodes running" in line:
                 break
-        assert len(_loop_children(domain_id)) == 4
+        assert len(node_pids(domain_id)) == 4
         process.send_signal(signal.SIGINT)
     output, _ = process.communicate(timeout=120)
     output = "".join(lines) + output
     assert process.returncode == 0, output
     assert "'telescope': 0" in output
-    assert _loop_children(domain_id) == []
+    assert node_pids(domain_id) == {}
     if stop == "finished":
         dm_line = next(line for line in output.splitlines() if line.startswith("dm "))
         assert dm_line.split()[2] == "200"

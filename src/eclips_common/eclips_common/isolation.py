@@ -82,3 +82,22 @@ def isolated_environment(domain_id: int, base: dict | None = None) -> dict:
             os.replace(tmp, profile)
         env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(profile)
     return env
+
+
+def node_pids(domain_id: int) -> dict[str, int]:
+    """PIDs of the node processes running on ``domain_id``, by node name (``__node:=`` remap)."""
+    pids = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            arguments = (entry / "cmdline").read_bytes().split(b"\0")
+            environ = (entry / "environ").read_bytes().split(b"\0")
+        except OSError:  # gone, or not ours to read
+            continue
+        if f"ROS_DOMAIN_ID={domain_id}".encode() not in environ:
+            continue
+        for argument in arguments:
+            if argument.startswith(b"__node:="):
+                pids[argument[len(b"__node:="):].decode()] = int(entry.name)
+    return pids

@@ -83,6 +83,7 @@ class DmNode(LoopNode):
         self.last_answered = max(self.last_answered, msg.answers_frame_index)
         opd_m, clipped = self.driver.opd_m(values_m)
         apply_s = self.driver.apply_time_s(msg.exposure_end_s)
+        self.times.mark("due", msg.answers_frame_index, apply_s)
         if self.p["timing"] == "lockstep":
             self.publish_surface(msg, opd_m, clipped, apply_s)
         else:
@@ -111,7 +112,6 @@ class DmNode(LoopNode):
         out.opd_m = to_float64_field(opd_m)
         self.pub.publish(out)
         self.times.mark("applied", command.answers_frame_index, applied_s)
-        self.times.mark("due", command.answers_frame_index, self.driver.apply_time_s(command.exposure_end_s))
 
 
 def main(args=None):
