@@ -106,7 +106,8 @@ def run_loop_once(args, pixels_across: int, rate_hz: float, duration_s: float, r
     shutil.rmtree(log_dir, ignore_errors=True)
     spec = RunSpec(rate_hz=float(rate_hz), pixels_across=pixels_across, grid_size_px=args.grid_size_px,
                    num_modes=args.num_modes, delay_frames=args.delay_frames, duration_s=duration_s,
-                   timing="realtime", record=False, time_log_dir=str(log_dir.resolve()))
+                   timing="realtime", record=False, time_log_dir=str(log_dir.resolve()),
+                   realtime_priority=args.realtime_priority)
     params_file = prepare_run(spec, run_dir, args.bags_dir, args.cache_dir)
     # A node killed at stop writes no time log: on a loaded machine 5 s was seen not to suffice.
     supervisor = Supervisor(LOOP_NODES, str(params_file), isolated_environment(domain_id),
@@ -188,6 +189,13 @@ def point_dir(args, pixels_across: int, rate_hz: float, search_try: bool = False
     return args.work_dir / f"{pixels_across}px_{rate_hz:g}hz{'_search' if search_try else ''}"
 
 
+def baseline_priorities(base: int) -> tuple[int, int]:
+    """SCHED_FIFO priorities of ping and pong: the telescope's and the DM's in the loop."""
+    from eclips_common.realtime import loop_priorities
+    priorities = loop_priorities(base)
+    return priorities["telescope"], priorities["dm"]
+
+
 def measure_baseline(args, pixels_across: int, rate_hz: float, domains: dict, run_dir: Path) -> dict | None:
     """The transport baseline of one configuration's payload sizes; None (and why, printed) if it failed.
 
@@ -197,7 +205,8 @@ def measure_baseline(args, pixels_across: int, rate_hz: float, domains: dict, ru
     try:
         return transport_baseline.measure(rate_hz, payload_sizes(args, pixels_across).values(),
                                           args.baseline_duration_s, args.warmup_s,
-                                          isolated_environment(domains["baseline"]), run_dir / "baseline")
+                                          isolated_environment(domains["baseline"]), run_dir / "baseline",
+                                          baseline_priorities(args.realtime_priority))
     except RuntimeError as exc:
         print(f"   {exc}: no ratios for this configuration", flush=True)
         return None
@@ -214,7 +223,8 @@ def run_point(args, pixels_across: int, rate_hz: float, duration_s: float, domai
                           stop_on_loss=search_try)
     point["config"] = {"pixels_across": pixels_across, "grid_size_px": args.grid_size_px,
                        "num_modes": args.num_modes, "rate_hz": float(rate_hz), "delay_frames": args.delay_frames,
-                       "duration_s": duration_s, "payload_doubles": sizes}
+                       "duration_s": duration_s, "payload_doubles": sizes,
+                       "realtime_priority": args.realtime_priority}
     point["baseline"], point["ratios"] = None, {}
     if baseline is not None:
         attach_baseline(point, baseline, sizes)
@@ -366,6 +376,9 @@ def parse_args(argv=None):
     parser.add_argument("--rates", default="100,1000", help="loop rates [Hz], comma separated")
     parser.add_argument("--grid-size-px", type=int, default=128, help="pupil grid of the OPD and DM surface")
     parser.add_argument("--num-modes", type=int, default=10)
+    parser.add_argument("--realtime-priority", type=int, default=0,
+                        help="SCHED_FIFO base priority of the nodes and of the ping-pong "
+                             "(eclips_common.realtime; 0: the normal scheduler)")
     parser.add_argument("--delay-frames", type=float, default=1.5)
     parser.add_argument("--duration-s", type=float, default=20.0, help="loop run per configuration")
     parser.add_argument("--warmup-s", type=float, default=1.0,
@@ -409,7 +422,8 @@ def main(argv=None) -> int:
     total = len(args.configs) * len(args.rates)
     print(f"bench_loop: {total} configurations (WFS {args.configs} px x {args.rates} Hz), grid "
           f"{args.grid_size_px} px, {args.duration_s:g} s each, baseline {args.baseline_duration_s:g} s per size, "
-          f"max-rate search {args.max_rate_search}; load average {os.getloadavg()[0]:.2f} on "
+          f"max-rate search {args.max_rate_search}; scheduler "
+          f"{f'SCHED_FIFO from priority {args.realtime_priority}' if args.realtime_priority else 'normal (CFS)'}; load average {os.getloadavg()[0]:.2f} on "
           f"{os.cpu_count()} cores; writing {args.output}", flush=True)
     done = 0
     for px in args.configs:

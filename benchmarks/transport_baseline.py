@@ -65,7 +65,8 @@ def _spin(node, executor, done) -> None:
         rclpy.try_shutdown()
 
 
-def run_ping(rate_hz: float, payloads: list[int], duration_s: float, warmup_s: float, log_path: str) -> int:
+def run_ping(rate_hz: float, payloads: list[int], duration_s: float, warmup_s: float, log_path: str,
+             priority: int = 0) -> int:
     """Publish each payload size in turn at ``rate_hz``; log publish and answer times."""
     import rclpy
     from rclpy.node import Node
@@ -74,6 +75,7 @@ def run_ping(rate_hz: float, payloads: list[int], duration_s: float, warmup_s: f
     from eclips_common.msgconv import to_float64_field
     from eclips_common.node import make_executor
     from eclips_common.qos import LOOP_QOS
+    from eclips_common.realtime import set_process_priority
     from eclips_common.timing_log import FrameTimeLog
     from eclips_msgs.msg import OpdFrame
 
@@ -110,6 +112,7 @@ def run_ping(rate_hz: float, payloads: list[int], duration_s: float, warmup_s: f
             state["size"], state["tick"] = state["size"] + 1, 0
 
     node.create_timer(1.0 / rate_hz, tick)
+    set_process_priority(priority)
     _spin(node, make_executor(), lambda: state["size"] >= len(payloads) or bool(state["failed"]))
     if state["failed"]:
         print(f"transport_baseline ping: {state['failed']}", file=sys.stderr)
@@ -117,7 +120,7 @@ def run_ping(rate_hz: float, payloads: list[int], duration_s: float, warmup_s: f
     return 0
 
 
-def run_pong(payloads: list[int], log_path: str) -> int:
+def run_pong(payloads: list[int], log_path: str, priority: int = 0) -> int:
     """Answer every ping at once with the message received; log arrival times."""
     import rclpy
     from rclpy.node import Node
@@ -125,6 +128,7 @@ def run_pong(payloads: list[int], log_path: str) -> int:
 
     from eclips_common.node import make_executor
     from eclips_common.qos import LOOP_QOS
+    from eclips_common.realtime import set_process_priority
     from eclips_common.timing_log import FrameTimeLog
     from eclips_msgs.msg import OpdFrame
 
@@ -139,6 +143,7 @@ def run_pong(payloads: list[int], log_path: str) -> int:
             pub.publish(msg)
 
         node.create_subscription(OpdFrame, ping_topic(n), answer, LOOP_QOS)
+    set_process_priority(priority)
     _spin(node, make_executor(), lambda: False)
     return 0
 
@@ -148,7 +153,8 @@ def _die_with_parent() -> None:
     ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
-def measure(rate_hz: float, payloads, duration_s: float, warmup_s: float, env: dict, work_dir: Path) -> dict:
+def measure(rate_hz: float, payloads, duration_s: float, warmup_s: float, env: dict, work_dir: Path,
+            priorities: tuple[int, int] = (0, 0)) -> dict:
     """Run pong and ping as two processes on ``env``'s ROS domain; return the statistics per size.
 
     Parameters
@@ -163,6 +169,9 @@ def measure(rate_hz: float, payloads, duration_s: float, warmup_s: float, env: d
         Environment of the two processes (``eclips_common.isolation.isolated_environment``).
     work_dir : Path
         Where the two time logs are written.
+    priorities : (int, int)
+        SCHED_FIFO priorities of ping and pong (0: the normal scheduler), to
+        compare with a loop run under the same (`eclips_common.realtime`).
 
     Returns
     -------
@@ -181,12 +190,13 @@ def measure(rate_hz: float, payloads, duration_s: float, warmup_s: float, env: d
         path.unlink(missing_ok=True)
     sizes = ",".join(map(str, payloads))
     script = str(Path(__file__).resolve())
-    pong = subprocess.Popen([sys.executable, script, "pong", "--payloads", sizes, "--log", str(pong_log)],
+    pong = subprocess.Popen([sys.executable, script, "pong", "--payloads", sizes, "--log", str(pong_log),
+                             "--priority", str(priorities[1])],
                             env=env, start_new_session=True, preexec_fn=_die_with_parent)
     try:
         ping = subprocess.Popen([sys.executable, script, "ping", "--payloads", sizes, "--log", str(ping_log),
                                  "--rate-hz", repr(rate_hz), "--duration-s", repr(duration_s),
-                                 "--warmup-s", repr(warmup_s)],
+                                 "--warmup-s", repr(warmup_s), "--priority", str(priorities[0])],
                                 env=env, start_new_session=True, preexec_fn=_die_with_parent)
         timeout_s = MATCH_TIMEOUT_S + 30.0 + len(payloads) * (warmup_s + duration_s + DRAIN_S) * 2.0
         try:
@@ -222,16 +232,18 @@ def main(argv=None) -> int:
             p.add_argument("--warmup-s", type=float, default=0.5, help="unmeasured time before each size")
         if role != "run":
             p.add_argument("--log", required=True, help="time log to write (npz)")
+        p.add_argument("--priority", type=int, default=0,
+                       help="SCHED_FIFO priority of ping and pong (0: the normal scheduler)")
     args = parser.parse_args(argv)
     payloads = [int(n) for n in args.payloads.split(",")]
     if args.role == "ping":
-        return run_ping(args.rate_hz, payloads, args.duration_s, args.warmup_s, args.log)
+        return run_ping(args.rate_hz, payloads, args.duration_s, args.warmup_s, args.log, args.priority)
     if args.role == "pong":
-        return run_pong(payloads, args.log)
+        return run_pong(payloads, args.log, args.priority)
     from eclips_common.isolation import allocate_domain_id, isolated_environment
     with tempfile.TemporaryDirectory(prefix="transport_baseline_") as tmp:
         result = measure(args.rate_hz, payloads, args.duration_s, args.warmup_s,
-                         isolated_environment(allocate_domain_id()), Path(tmp))
+                         isolated_environment(allocate_domain_id()), Path(tmp), (args.priority, args.priority))
     print(json.dumps(result, indent=2))
     return 0
 

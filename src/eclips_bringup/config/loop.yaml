@@ -16,6 +16,10 @@
     pixels_across: 64          # WFS detector pixels across the pupil
     num_modes: 10              # controlled modes (first PCA modes of the series)
     basis_file: ""             # control basis (PcaBasis npz stored with the bag)
+    # SCHED_FIFO priority of each node's threads, 0 = the normal scheduler. Needs
+    # CAP_SYS_NICE or an rtprio limit. `eclips_loop --realtime-priority N` sets
+    # telescope N+4, dm N+3, rtc N+2, wfs N+1, recorder N (eclips_common.realtime).
+    realtime_priority: 0
 telescope:
   ros__parameters:
     source: bag                # bag, synthetic (generated at start-up) or placeholder

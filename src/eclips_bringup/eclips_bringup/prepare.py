@@ -18,6 +18,7 @@ import yaml
 
 from eclips_analysis.emulator_model import design_loop
 from eclips_common.params import TIMINGS
+from eclips_common.realtime import loop_priorities
 from eclips_disturbance import bags
 from eclips_disturbance.cli import write_sample_bag
 from eclips_rtc.calibrate import calibrate_basis
@@ -33,7 +34,9 @@ class RunSpec:
     """The choices that define one closed-loop run (defaults: the README's main job).
 
     ``bag_path`` replays a bag of one's own (with its basis) instead of the sample;
-    ``time_log_dir`` makes every node write its per-frame event times there.
+    ``time_log_dir`` makes every node write its per-frame event times there;
+    ``realtime_priority`` > 0 runs the nodes under SCHED_FIFO from that base
+    priority (`eclips_common.realtime.loop_priorities`).
     """
 
     sample: str = "B"
@@ -52,12 +55,14 @@ class RunSpec:
     record: bool = True
     bag_path: str = ""
     time_log_dir: str = ""
+    realtime_priority: int = 0
 
     def __post_init__(self):
         if self.timing not in TIMINGS:
             raise ValueError(f"timing must be one of {TIMINGS}, got {self.timing!r}")
         if not self.duration_s > 0:
             raise ValueError(f"duration_s must be > 0, got {self.duration_s}")
+        loop_priorities(self.realtime_priority)
 
     @property
     def num_frames(self) -> int:
@@ -130,6 +135,8 @@ def prepare_run(spec: RunSpec, run_dir: Path, bags_dir: Path = Path("bags"),
             min_subscribers=2 if spec.record else 1)
     _update(params, "wfs", magnitude_v=float(spec.magnitude_v), seed=int(spec.seed))
     _update(params, "rtc", calibration_file=str(calibration_file), controller_file=str(controller_file))
+    for node, priority in loop_priorities(spec.realtime_priority).items():
+        _update(params, node, realtime_priority=priority)
     params_file = run_dir / "params.yaml"
     _update(params, "recorder", output_dir=str(run_dir), run_name="bag", config_file=str(params_file),
             large_topic_decimation=int(spec.large_topic_decimation))

@@ -16,6 +16,7 @@ from eclips_msgs.msg import LoopStatus
 from .msgconv import stamp_from_seconds
 from .params import Param, ParameterError, declare_parameters
 from .qos import STATUS_QOS, TOPIC_STATUS
+from .realtime import REALTIME_PRIORITY, set_process_priority
 from .scheduler import WallClockScheduler
 from .timing_log import FrameTimeLog
 
@@ -45,7 +46,9 @@ class LoopNode(Node):
         self._busy_max_s = 0.0
         self.latency_last_s = 0.0
         self.last_message = ""
-        log_dir = declare_parameters(self, [TIME_LOG_DIR])["time_log_dir"]
+        common = declare_parameters(self, [TIME_LOG_DIR, REALTIME_PRIORITY])
+        log_dir = common["time_log_dir"]
+        self.realtime_priority = common["realtime_priority"]
         self.times = FrameTimeLog(f"{log_dir}/{self.get_name()}.npz" if log_dir else "")
         self._scheduler = None
         self._status_pub = self.create_publisher(LoopStatus, TOPIC_STATUS, STATUS_QOS)
@@ -138,7 +141,8 @@ def run_node(node_class, args=None) -> int:
     """Process entry point: init, build the node, spin until SIGINT/SIGTERM, clean up.
 
     A :class:`ParameterError` at construction exits with status 2 and the message
-    naming the parameter, before any topic is touched. A clean stop ends the
+    naming the parameter, before any topic is touched; so does a
+    ``realtime_priority`` the process may not have. A clean stop ends the
     process (status 0) without returning.
 
     rclpy's own signal handling is off: the EventsExecutor spins in C++ and neither
@@ -158,6 +162,14 @@ def run_node(node_class, args=None) -> int:
         return 2
     executor = make_executor()
     executor.add_node(node)
+    try:
+        # After the node is built: DDS starts its threads with the participant.
+        set_process_priority(node.realtime_priority)
+    except PermissionError as exc:
+        print(f"[FATAL] {ParameterError(node.get_name(), 'realtime_priority', str(exc))}", file=sys.stderr, flush=True)
+        node.destroy_node()
+        rclpy.try_shutdown()
+        return 2
     try:
         while not stop_requested and rclpy.ok():
             executor.spin_once(timeout_sec=0.1)

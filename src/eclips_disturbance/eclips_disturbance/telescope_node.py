@@ -102,6 +102,9 @@ class TelescopeNode(LoopNode):
             self.opd_of = lambda k: source.exposure_averaged_opd_m(k + 1, self.period_s)
         else:
             self.opd_of = lambda k: source.opd_m(k + 1)
+        # The first call filters the whole series (the exposure boxcar, ~0.1 s): done
+        # now, not on frame 0, where it held the real-time loop 70 frames behind.
+        self.opd_of(0)
         self.get_logger().info(f"source {p['source']} ({self.basis_id or 'no basis'}), "
                                f"{p['rate_hz']} Hz, {p['timing']}")
 

@@ -18,6 +18,7 @@ Faults (``docs/faults.md``, logic in ``safety.py``):
 """
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -75,10 +76,13 @@ class RtcNode(LoopNode):
         self.outputs = [self.cmd_pub]
         self.create_subscription(WfsFrame, TOPIC_WFS_IMAGE, self.on_image, LOOP_QOS)
         self.watchdog = None
+        # The watchdog runs on the real-time thread (LoopNode.call_at), the frames on
+        # the executor's: the lock keeps the loop state whole between the two.
+        self._lock = threading.Lock()
+        self._watching = False
+        self._watch_stopped = False
         if self.p["timing"] == "realtime":
             self.watchdog = WfsWatchdog(self.period_s, self.p["wfs_timeout_frames"])
-            # One tick a frame both checks the WFS stream and paces the safe-state commands.
-            self.tick_timer = self.create_timer(self.period_s, self.on_tick)
             self.create_subscription(LoopStatus, TOPIC_STATUS, self.on_status, STATUS_QOS)
         self.get_logger().info(f"{self.rtc.num_modes} modes of {self.basis_id}, "
                                f"{self.p['rate_hz']} Hz, {self.p['delay_frames']} frames delay")
@@ -123,6 +127,10 @@ class RtcNode(LoopNode):
         started = time.perf_counter()
         received_s = time.time()
         self.times.mark("received", msg.frame_index, received_s)
+        with self._lock:
+            self._on_image(msg, started, received_s)
+
+    def _on_image(self, msg: WfsFrame, started: float, received_s: float) -> None:
         if self.state == "waiting":
             # A command sent before the DM is matched is lost: the loop closes once
             # the DM can hear it, so that its first command is the one applied.
@@ -142,6 +150,9 @@ class RtcNode(LoopNode):
             outage_s = self.watchdog.frame(received_s)
             if outage_s is not None and self.state != OPEN_LOOP:
                 self._resume(msg.frame_index, outage_s)
+            if not self._watching:
+                self._watching = True
+                self.call_at(self.watchdog.deadline_s, self._watch)
         if self.last_wfs_index >= 0:
             self.frames_lost += msg.frame_index - self.last_wfs_index - 1
         self.last_wfs_index = msg.frame_index
@@ -180,19 +191,34 @@ class RtcNode(LoopNode):
 
     def on_status(self, msg: LoopStatus) -> None:
         """At the end of the series no more WFS frames come: that is not a WFS failure."""
-        if msg.node_name == "telescope" and msg.state == "finished" and self.state == RUNNING:
-            self.tick_timer.cancel()
+        if msg.node_name == "telescope" and msg.state == "finished":
+            with self._lock:
+                if self.state == RUNNING:
+                    self._watch_stopped = True
 
-    def on_tick(self) -> None:
-        """Once a frame (real time): a safe-state command while in one, else the WFS watchdog."""
-        if self.state in SAFE_STATES.values():
-            self.publish_safe_command(self.safe_command.next_m())
-            return
-        if self.state != RUNNING:
-            return
-        silence_s = self.watchdog.check(time.time())
-        if silence_s is None:
-            return
+    def _watch(self) -> None:
+        """Real-time thread: the WFS watchdog, and each frame's safe-state command while in one.
+
+        It wakes at the watchdog's deadline, three frames after the last WFS frame
+        (not every frame: a wake-up costs CPU the 1 kHz loop does not have), and
+        books itself again.
+        """
+        with self._lock:
+            if self._watch_stopped or self.state == OPEN_LOOP:
+                return
+            now_s = time.time()
+            if self.state in SAFE_STATES.values():
+                self.publish_safe_command(self.safe_command.next_m())
+                self.call_at(now_s + self.period_s, self._watch)
+                return
+            silence_s = self.watchdog.check(now_s)
+            if silence_s is None:
+                self.call_at(max(self.watchdog.deadline_s, now_s), self._watch)
+                return
+            self._enter_safe_state(silence_s)
+            self.call_at(now_s + self.period_s, self._watch)
+
+    def _enter_safe_state(self, silence_s: float) -> None:
         self.state = self.safe_command.state
         self.safe_command.start(self.last_command_m)
         self.last_message = (f"WFS stream stopped: no frame for {silence_s * 1e3:.1f} ms "

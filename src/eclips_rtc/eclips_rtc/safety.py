@@ -34,8 +34,8 @@ DIVERGENCE_WINDOW_FRAMES = 10
 class WfsWatchdog:
     """Declares the WFS stream stopped after ``timeout_frames`` periods without a frame.
 
-    Call :meth:`frame` when a WFS frame arrives and :meth:`check` once a frame
-    period. The watchdog arms at the first frame (before it the loop has not
+    Call :meth:`frame` when a WFS frame arrives and :meth:`check` at
+    :attr:`deadline_s` (or more often). The watchdog arms at the first frame (before it the loop has not
     started), trips at the first check at least ``timeout_frames`` periods after
     the last frame, and clears at the next frame.
 
@@ -65,6 +65,11 @@ class WfsWatchdog:
     def armed(self) -> bool:
         """Whether a frame has been seen (the loop has started)."""
         return not math.isnan(self.last_frame_s)
+
+    @property
+    def deadline_s(self) -> float:
+        """When the stream will count as stopped if no frame comes before (NaN until armed)."""
+        return self.last_frame_s + self.timeout_s
 
     def frame(self, now_s: float) -> float | None:
         """Record a frame arriving at ``now_s``.
