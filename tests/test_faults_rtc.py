@@ -26,10 +26,10 @@ from eclips_bringup.nodes import LOOP_NODES
 from eclips_bringup.prepare import RunSpec, prepare_run
 from eclips_bringup.supervisor import Supervisor
 from eclips_common.isolation import allocate_domain_id, isolated_environment
-from eclips_common.msgconv import seconds_from_stamp
+from eclips_common.msgconv import seconds_from_stamp, to_float64_field
 from eclips_common.params import ParameterError
 from eclips_common.qos import LOOP_QOS, STATUS_QOS, TOPIC_COMMAND, TOPIC_DM_SURFACE, TOPIC_RECONSTRUCTED, TOPIC_STATUS
-from eclips_msgs.msg import DmCommand, DmSurface, LoopStatus, ModalVector
+from eclips_msgs.msg import DmCommand, DmSurface, LoopStatus, ModalVector, WfsFrame
 from eclips_rtc.controllers import ArmaBank
 from eclips_rtc.rtc import ControllerSet
 from eclips_rtc.safety import (DIVERGENCE_WINDOW_FRAMES, SAFE_BLEED, SAFE_HOLD, DivergenceDetector, SafeCommand,
@@ -177,6 +177,33 @@ def test_bleed_factor_outside_the_open_interval_is_refused_by_name(small_run, ro
     with pytest.raises(ParameterError, match="bleed_factor_per_frame"):
         RtcNode(context=ros_context, parameter_overrides=node_parameters(
             str(small_run), "rtc", {"bleed_factor_per_frame": 1.0}))
+
+
+def test_a_frame_too_old_to_correct_is_skipped_and_the_next_fresh_one_answered(small_run, ros_context):
+    from eclips_rtc.rtc_node import RtcNode
+    rtc = RtcNode(context=ros_context, parameter_overrides=node_parameters(
+        str(small_run), "rtc", {"timing": "realtime", "max_frame_age_frames": 3.0}))
+    sent = []
+    rtc.cmd_pub.publish = sent.append
+    rtc.state = "running"
+    image_e = to_float64_field(rtc.rtc.calibration.reference_image)
+    period_s = 1.0 / SMALL["rate_hz"]
+
+    def frame(index: int, age_frames: float) -> WfsFrame:
+        end_s = time.time() - age_frames * period_s
+        msg = WfsFrame(frame_index=index, exposure_start_s=end_s - period_s, exposure_s=period_s)
+        msg.image_e = image_e
+        return msg
+    try:
+        rtc.on_image(frame(0, age_frames=0.2))
+        rtc.on_image(frame(1, age_frames=3.5))
+        assert [c.answers_frame_index for c in sent] == [0]
+        assert rtc.frames_late == 1 and "skipped" in rtc.last_message
+        rtc.on_image(frame(2, age_frames=0.2))
+        assert [c.answers_frame_index for c in sent] == [0, 2]
+        assert (rtc.frames_lost, rtc.frames_rejected) == (0, 0)
+    finally:
+        rtc.destroy_node()
 
 
 @dataclasses.dataclass

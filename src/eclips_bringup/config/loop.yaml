@@ -41,6 +41,9 @@ rtc:
     # Faults (docs/faults.md). realtime only: no WFS frame for this many frame
     # periods puts the DM in its safe state (detected within one more period).
     wfs_timeout_frames: 3
+    # realtime only: a WFS frame reaching the RTC more than this many frames after its
+    # exposure ended is skipped (the DM holds) instead of answered late; 0 = never.
+    max_frame_age_frames: 3.0
     safe_state: hold           # hold: repeat the last command; bleed: scale it by bleed_factor_per_frame each frame
     bleed_factor_per_frame: 0.99
     # Opens the loop when the rms of the reconstructed residual of the controlled

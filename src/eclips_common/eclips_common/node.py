@@ -1,6 +1,7 @@
 """What every loop node shares: start-up, telemetry and the process entry point."""
 from __future__ import annotations
 
+import gc
 import os
 import signal
 import sys
@@ -162,6 +163,11 @@ def run_node(node_class, args=None) -> int:
         return 2
     executor = make_executor()
     executor.add_node(node)
+    # The start-up objects (numpy, scipy, hcipy, the models: ~190 000 in the WFS) are
+    # never freed: out of the collector's reach, a full collection no longer scans
+    # them, which took 83 ms in the WFS (83 frames at 1 kHz, with the GIL held).
+    gc.collect()
+    gc.freeze()
     try:
         # After the node is built: DDS starts its threads with the participant.
         set_process_priority(node.realtime_priority)

@@ -12,6 +12,8 @@ Faults (``docs/faults.md``, logic in ``safety.py``):
   RTC enters ``safe_hold`` or ``safe_bleed`` and sends the DM a safe-state command
   every frame; the next WFS frame closes the loop again from the command the DM
   holds. (In lockstep, time stops with the frames: a dead WFS stalls the loop.)
+- ``realtime`` only: a WFS frame older than ``max_frame_age_frames`` at arrival is
+  skipped (no command; the DM holds; counted late).
 - When the windowed residual of the controlled modes passes
   ``divergence_threshold_m``, the RTC opens the loop (``open_loop``): it commands
   the DM flat once and sends nothing more until it is restarted.
@@ -53,6 +55,9 @@ PARAMS = [
           "bleed it to flat", choices=tuple(SAFE_STATES)),
     Param("bleed_factor_per_frame", 0.99, "factor on the command each frame in the bleed safe state, in (0, 1)",
           min_value=0.0, max_value=1.0),
+    Param("max_frame_age_frames", 3.0, "realtime only: a WFS frame that reaches the RTC more than this many "
+          "frame periods after its exposure ended is skipped (no command: the DM holds; counted late); "
+          "0 = use every frame", min_value=0.0, max_value=1000.0),
     Param("divergence_threshold_m", 1e-9, f"rms of the reconstructed residual of the controlled modes, over "
           f"{DIVERGENCE_WINDOW_FRAMES} frames, that opens the loop [m]", min_value=1e-15, max_value=1.0),
 ]
@@ -67,6 +72,7 @@ class RtcNode(LoopNode):
         self.image_shape = self.rtc.calibration.reference_image.shape
         self.period_s = 1.0 / self.p["rate_hz"]
         self.delay_s = self.p["delay_frames"] * self.period_s
+        self.max_frame_age_s = self.p["max_frame_age_frames"] * self.period_s if self.p["timing"] == "realtime" else 0.0
         self.command_index = 0
         self.last_wfs_index = -1
         self.last_command_m = np.zeros(self.rtc.num_modes)
@@ -142,10 +148,17 @@ class RtcNode(LoopNode):
             return
         try:
             image_e = from_float64_field(msg.image_e, self.image_shape, name="WfsFrame.image_e")
-            estimate_m = self.rtc.estimate(image_e)
         except ValueError as exc:
             self.count_rejected(f"WFS frame {msg.frame_index}: {exc}")
             return
+        age_s = received_s - (msg.exposure_start_s + msg.exposure_s)
+        stale = bool(self.max_frame_age_s) and age_s > self.max_frame_age_s
+        if not stale:
+            try:
+                estimate_m = self.rtc.estimate(image_e)
+            except ValueError as exc:
+                self.count_rejected(f"WFS frame {msg.frame_index}: {exc}")
+                return
         if self.watchdog is not None:
             outage_s = self.watchdog.frame(received_s)
             if outage_s is not None and self.state != OPEN_LOOP:
@@ -156,6 +169,9 @@ class RtcNode(LoopNode):
         if self.last_wfs_index >= 0:
             self.frames_lost += msg.frame_index - self.last_wfs_index - 1
         self.last_wfs_index = msg.frame_index
+        if stale:
+            self._skip_stale(msg.frame_index, age_s)
+            return
         stamp = msg.header.stamp if self.p["timing"] == "lockstep" else stamp_from_seconds(time.time())
         res = ModalVector(frame_index=msg.frame_index, basis_id=self.basis_id,
                           quantity=ModalVector.RECONSTRUCTED_RESIDUAL)
@@ -171,6 +187,19 @@ class RtcNode(LoopNode):
                 self.publish_command(self.rtc.control(estimate_m), exposure_end_s, stamp)
                 self.times.mark("published", msg.frame_index, time.time())
         self.count_processed(msg.frame_index, started)
+
+    def _skip_stale(self, frame_index: int, age_s: float) -> None:
+        """A frame too old to correct anything: no command, the DM holds.
+
+        A command computed from it would land frames later than the controllers
+        were designed for; after a stall of the machine the queued frames would
+        all do so, and that extra delay makes an aggressive loop unstable. Real
+        RTCs skip frames they are too late for, and so does this one.
+        """
+        self.frames_late += 1
+        self.last_message = (f"WFS frame {frame_index} skipped: {age_s / self.period_s:.1f} frames old at the RTC "
+                             f"(max_frame_age_frames {self.p['max_frame_age_frames']:g}); the DM holds")
+        self.get_logger().warning(self.last_message, throttle_duration_sec=1.0)
 
     def publish_command(self, values_m: np.ndarray, exposure_end_s: float, stamp, safe_state: bool = False) -> None:
         """Send the DM a command answering the last WFS frame (a safe-state one answers it again)."""
