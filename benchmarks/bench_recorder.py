@@ -175,7 +175,8 @@ def run_recorded_loop(args, workdir: Path) -> int:
     from eclips_bringup.prepare import RunSpec, prepare_run
 
     spec = RunSpec(rate_hz=args.rate_hz, duration_s=args.duration_s, timing="realtime", grid_size_px=64,
-                   pixels_across=64, record=True, large_topic_decimation=args.decimation)
+                   pixels_across=64, record=True, large_topic_decimation=args.decimation,
+                   realtime_priority=args.realtime_priority)
     params = prepare_run(spec, workdir / "run", Path("bags"), Path("runs/cache"))
     domain_id = allocate_domain_id()
     # run_loop as eclips_loop runs a prepared, recorded run (a bare --params-file runs no recorder).
@@ -229,6 +230,8 @@ def main(argv=None) -> int:
     parser.add_argument("--small-queue-depth", type=int, default=1000, help="recorder small_queue_depth")
     parser.add_argument("--loop", action="store_true",
                         help="record the real loop in real time instead of a synthetic publisher")
+    parser.add_argument("--realtime-priority", type=int, default=0,
+                        help="with --loop: SCHED_FIFO base priority of the nodes (eclips_common.realtime)")
     args = parser.parse_args(argv)
     workdir = Path(tempfile.mkdtemp(prefix="bench_recorder_"))
     if args.loop:
