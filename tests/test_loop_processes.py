@@ -9,6 +9,7 @@ from rclpy.node import Node
 
 from eclips_bringup.composition import compose
 from eclips_bringup.prepare import RunSpec, prepare_run
+from eclips_bringup.supervisor import Supervisor
 from eclips_common.isolation import allocate_domain_id, node_pids
 from eclips_common.qos import LOOP_QOS, TOPIC_DM_SURFACE, TOPIC_OPD
 from eclips_msgs.msg import DmSurface, OpdFrame
@@ -129,10 +130,19 @@ def test_two_runs_on_one_machine_do_not_cross_talk(small_run):
         assert process.returncode == 0, output
         domains.add(next(line for line in output.splitlines() if "ROS domain" in line).split("ROS domain ")[1].split()[0])
         header = next(line.split() for line in output.splitlines() if line.startswith("node"))
-        for line in output.splitlines():
-            fields = line.split()
-            if fields and fields[0] in ("telescope", "wfs", "rtc", "dm"):
-                row = dict(zip(header, fields))
-                # Frames of the other run would show up as duplicates (rejected) or extra frames.
-                assert (row["processed"], row["rejected"]) == ("400", "0"), line
+        rows = {fields[0]: dict(zip(header, fields)) for fields in map(str.split, output.splitlines())
+                if fields and fields[0] in ("telescope", "wfs", "rtc", "dm")}
+        # Frames of the other run would show up as duplicates (rejected) or extra frames.
+        assert all(row["rejected"] == "0" for row in rows.values()), output
+        assert (rows["telescope"]["processed"], rows["wfs"]["processed"]) == ("400", "400"), output
+        # Two loops on two cores stall each other: the RTC may skip frames too old to
+        # correct (counted late), which the DM then never gets.
+        assert int(rows["rtc"]["processed"]) + int(rows["rtc"]["late"]) == 400, output
+        assert rows["dm"]["processed"] == rows["rtc"]["processed"], output
     assert len(domains) == 2
+
+
+def test_supervised_nodes_get_one_blas_thread_unless_the_caller_says_otherwise():
+    assert Supervisor((), "params.yaml", {"ROS_DOMAIN_ID": "7"}).env == {
+        "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "ROS_DOMAIN_ID": "7"}
+    assert Supervisor((), "params.yaml", {"OPENBLAS_NUM_THREADS": "2"}).env["OPENBLAS_NUM_THREADS"] == "2"

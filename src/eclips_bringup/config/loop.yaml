@@ -43,7 +43,9 @@ rtc:
     wfs_timeout_frames: 3
     # realtime only: a WFS frame reaching the RTC more than this many frames after its
     # exposure ended is skipped (the DM holds) instead of answered late; 0 = never.
-    max_frame_age_frames: 3.0
+    # Too low, and the machine's own stalls (30-80 ms seen here) lose frames even at
+    # 100 Hz; too high, and the queue after a stall delays the loop enough to diverge.
+    max_frame_age_frames: 10.0
     safe_state: hold           # hold: repeat the last command; bleed: scale it by bleed_factor_per_frame each frame
     bleed_factor_per_frame: 0.99
     # Opens the loop when the rms of the reconstructed residual of the controlled

@@ -54,6 +54,12 @@ class Supervisor:
     processes: dict = field(default_factory=dict)
     _started_specs: dict = field(default_factory=dict, init=False, repr=False)
 
+    def __post_init__(self):
+        # One compute thread a node: OpenBLAS's own threads spin while they wait for
+        # work, and took a second core in the 128 px WFS (120 % of one core at
+        # 100 Hz), which the other nodes needed. A value the caller sets is kept.
+        self.env = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", **self.env}
+
     def start(self) -> None:
         for spec in self.specs:
             self.start_node(spec)

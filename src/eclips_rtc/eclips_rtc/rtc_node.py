@@ -55,7 +55,7 @@ PARAMS = [
           "bleed it to flat", choices=tuple(SAFE_STATES)),
     Param("bleed_factor_per_frame", 0.99, "factor on the command each frame in the bleed safe state, in (0, 1)",
           min_value=0.0, max_value=1.0),
-    Param("max_frame_age_frames", 3.0, "realtime only: a WFS frame that reaches the RTC more than this many "
+    Param("max_frame_age_frames", 10.0, "realtime only: a WFS frame that reaches the RTC more than this many "
           "frame periods after its exposure ended is skipped (no command: the DM holds; counted late); "
           "0 = use every frame", min_value=0.0, max_value=1000.0),
     Param("divergence_threshold_m", 1e-9, f"rms of the reconstructed residual of the controlled modes, over "
