@@ -168,7 +168,12 @@ class RecorderNode(LoopNode):
             status = deserialize_message(data, LoopStatus)
             event = self.liveness.status(status.node_name, status.state, status.frames_processed, receive_ns)
             if event is not None:
-                self.get_logger().warning(event.message)
+                # A node that says it stopped has not failed: the end of every run says so.
+                # (rclpy refuses two severities from one call site: two calls.)
+                if event.kind is EventKind.NODE_STOPPED:
+                    self.get_logger().info(event.message)
+                else:
+                    self.get_logger().warning(event.message)
                 self.emit(event)
 
     def check_liveness(self) -> None:
