@@ -420,10 +420,10 @@ def main(argv=None) -> int:
                        "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}},
               "points": [], "max_rate": {}}
     total = len(args.configs) * len(args.rates)
+    scheduler = f"SCHED_FIFO from priority {args.realtime_priority}" if args.realtime_priority else "normal (CFS)"
     print(f"bench_loop: {total} configurations (WFS {args.configs} px x {args.rates} Hz), grid "
           f"{args.grid_size_px} px, {args.duration_s:g} s each, baseline {args.baseline_duration_s:g} s per size, "
-          f"max-rate search {args.max_rate_search}; scheduler "
-          f"{f'SCHED_FIFO from priority {args.realtime_priority}' if args.realtime_priority else 'normal (CFS)'}; load average {os.getloadavg()[0]:.2f} on "
+          f"max-rate search {args.max_rate_search}; scheduler {scheduler}; load average {os.getloadavg()[0]:.2f} on "
           f"{os.cpu_count()} cores; writing {args.output}", flush=True)
     done = 0
     for px in args.configs:

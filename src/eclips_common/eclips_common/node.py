@@ -161,6 +161,15 @@ def run_node(node_class, args=None) -> int:
         print(f"[FATAL] {exc}", file=sys.stderr, flush=True)
         rclpy.try_shutdown()
         return 2
+    try:
+        # After the node is built: DDS starts its threads with the participant (the
+        # executor's, started later, inherit the priority).
+        set_process_priority(node.realtime_priority)
+    except PermissionError as exc:
+        print(f"[FATAL] {ParameterError(node.get_name(), 'realtime_priority', str(exc))}", file=sys.stderr, flush=True)
+        node.destroy_node()
+        rclpy.try_shutdown()
+        return 2
     executor = make_executor()
     executor.add_node(node)
     # The start-up objects (numpy, scipy, hcipy, the models: ~190 000 in the WFS) are
@@ -168,14 +177,6 @@ def run_node(node_class, args=None) -> int:
     # them, which took 83 ms in the WFS (83 frames at 1 kHz, with the GIL held).
     gc.collect()
     gc.freeze()
-    try:
-        # After the node is built: DDS starts its threads with the participant.
-        set_process_priority(node.realtime_priority)
-    except PermissionError as exc:
-        print(f"[FATAL] {ParameterError(node.get_name(), 'realtime_priority', str(exc))}", file=sys.stderr, flush=True)
-        node.destroy_node()
-        rclpy.try_shutdown()
-        return 2
     try:
         while not stop_requested and rclpy.ok():
             executor.spin_once(timeout_sec=0.1)

@@ -43,9 +43,9 @@ def loop_priorities(base: int) -> dict[str, int]:
     """
     if base == 0:
         return {name: 0 for name in PRIORITY_OFFSETS}
-    top = base + max(PRIORITY_OFFSETS.values())
-    if base < 1 or top > MAX_PRIORITY:
-        raise ValueError(f"realtime priority base must be 0 (off) or 1..{MAX_PRIORITY - top + base}, got {base}")
+    highest_base = MAX_PRIORITY - max(PRIORITY_OFFSETS.values())
+    if not 1 <= base <= highest_base:
+        raise ValueError(f"realtime priority base must be 0 (off) or 1..{highest_base}, got {base}")
     return {name: base + offset for name, offset in PRIORITY_OFFSETS.items()}
 
 
@@ -67,13 +67,13 @@ def set_process_priority(priority: int) -> int:
     if priority == 0:
         return 0
     threads = [int(tid) for tid in os.listdir("/proc/self/task")]
-    try:
-        for tid in threads:
+    for tid in threads:
+        try:
             os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
-    except PermissionError as error:
-        raise PermissionError(f"SCHED_FIFO priority {priority} refused ({error.strerror}): the process needs "
-                              "CAP_SYS_NICE or an rtprio limit of at least that (ulimit -r, "
-                              "/etc/security/limits.d); set realtime_priority to 0 to run without") from error
-    except ProcessLookupError:  # a thread ended meanwhile
-        pass
+        except PermissionError as error:
+            raise PermissionError(f"SCHED_FIFO priority {priority} refused ({error.strerror}): the process needs "
+                                  "CAP_SYS_NICE or an rtprio limit of at least that (ulimit -r, "
+                                  "/etc/security/limits.d); set realtime_priority to 0 to run without") from error
+        except ProcessLookupError:  # this thread ended meanwhile; the others still get it
+            continue
     return len(threads)

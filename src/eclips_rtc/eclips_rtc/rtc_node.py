@@ -146,19 +146,14 @@ class RtcNode(LoopNode):
             self.count_rejected(f"WFS frame {msg.frame_index} out of order or duplicate "
                                 f"(last {self.last_wfs_index})")
             return
+        age_s = received_s - (msg.exposure_start_s + msg.exposure_s)
+        stale = bool(self.max_frame_age_s) and age_s > self.max_frame_age_s
         try:
             image_e = from_float64_field(msg.image_e, self.image_shape, name="WfsFrame.image_e")
+            estimate_m = None if stale else self.rtc.estimate(image_e)
         except ValueError as exc:
             self.count_rejected(f"WFS frame {msg.frame_index}: {exc}")
             return
-        age_s = received_s - (msg.exposure_start_s + msg.exposure_s)
-        stale = bool(self.max_frame_age_s) and age_s > self.max_frame_age_s
-        if not stale:
-            try:
-                estimate_m = self.rtc.estimate(image_e)
-            except ValueError as exc:
-                self.count_rejected(f"WFS frame {msg.frame_index}: {exc}")
-                return
         if self.watchdog is not None:
             outage_s = self.watchdog.frame(received_s)
             if outage_s is not None and self.state != OPEN_LOOP:
