@@ -11,6 +11,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/ModalVector.msg"
   "msg/DmCommand.msg"
   "msg/DmSurface.msg"
+  "msg/DmState.msg"
   "msg/LoopStatus.msg"
   "msg/LoopEvent.msg"
   DEPENDENCIES std_msgs

@@ -1,4 +1,6 @@
-# A command from the RTC to the deformable mirror.
+# A command from the RTC to the deformable mirror, and the loop's record of the frame it answers:
+# the estimate it was computed from and the WFS frame's ground truth travel with it, so that one
+# small message a frame is all the recorder needs at full rate.
 std_msgs/Header header            # stamp: time the RTC issued the command
 uint64 frame_index                # command counter of the RTC
 uint64 answers_frame_index        # WFS frame this command was computed from
@@ -9,3 +11,6 @@ uint8 MODAL=0
 uint8 ACTUATOR=1
 float64[] values_m                # modal coefficients [m rms] or actuator strokes [m]
 bool safe_state                   # sent by the RTC in a safe state (loop open): answers no new frame, answers_frame_index repeats
+float64[] estimate_m              # the RTC's estimate of the residual from that frame [m rms per mode]; empty in a safe state
+float64[] true_residual_m         # ground truth of that frame (WfsFrame.true_residual_m), empty if the WFS had no basis
+float64[] true_disturbance_m      # ground truth of that frame (WfsFrame.true_disturbance_m)

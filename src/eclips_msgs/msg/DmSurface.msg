@@ -1,4 +1,5 @@
-# The wavefront the DM adds, published each time a command is applied.
+# The wavefront the DM adds: the full OPD map, published one applied command in record_decimation
+# (for the recorder; the loop itself runs on DmState).
 std_msgs/Header header            # stamp: time the command was applied
 uint64 command_frame_index        # DmCommand.frame_index now applied
 uint64 answers_frame_index        # WFS frame that command answered
