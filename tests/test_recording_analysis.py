@@ -7,10 +7,13 @@ import pytest
 from eclips_analysis import analyze
 from eclips_analysis.contrast_model import STAND_IN_FLOOR_INTENSITY, STAND_IN_INTENSITY_PER_M2
 from eclips_analysis.recording import RunRecorder, TopicSpec, qos_from_profile
-from eclips_common.qos import LOOP_QOS, TOPIC_RECONSTRUCTED, TOPIC_TRUE_DISTURBANCE, TOPIC_TRUE_RESIDUAL
+from eclips_common.qos import LOOP_QOS
 from eclips_disturbance.bags import write_opd_bag
 
 MODAL = "eclips_msgs/msg/ModalVector"
+# The ModalVector topics of the loop before DmCommand carried the series (bags recorded then).
+TOPIC_TRUE_RESIDUAL, TOPIC_TRUE_DISTURBANCE, TOPIC_RECONSTRUCTED = (
+    "/wfs/true_residual", "/wfs/true_disturbance", "/rtc/residual")
 RATE_HZ = 1024.0
 NUM_FRAMES = 4096                                  # 4 s: whole periods of every sinusoid
 NPERSEG = 1024                                     # 1 Hz bins

@@ -17,10 +17,12 @@ from eclips_analysis.recording import (KEY_CONFIG_YAML, KEY_RECOVERY, RecoveryEr
 from eclips_bringup.nodes import executable_path
 from eclips_common.isolation import isolated_environment
 from eclips_common.msgconv import to_float64_field
-from eclips_common.qos import LOOP_QOS, TOPIC_RECONSTRUCTED, TOPIC_TRUE_RESIDUAL
+from eclips_common.qos import LOOP_QOS
 from eclips_msgs.msg import ModalVector
 
 MODAL = "eclips_msgs/msg/ModalVector"
+# The ModalVector topics the recorder subscribed to before DmCommand carried the series.
+TOPIC_TRUE_RESIDUAL, TOPIC_RECONSTRUCTED = "/wfs/true_residual", "/rtc/residual"
 
 
 def read_frames(path, topic):
@@ -67,15 +69,17 @@ def test_sigkilled_recorder_process_is_recovered(ros_context, tmp_path):
     assert not (bag / "metadata.yaml").exists()
     with pytest.raises(Exception):
         read_frames(bag, TOPIC_TRUE_RESIDUAL)
+    files = sorted(p.name for p in bag.iterdir())
     report = recover_bag(bag)
-    assert report.messages_by_topic[TOPIC_TRUE_RESIDUAL] == num_frames
-    assert read_frames(bag, TOPIC_TRUE_RESIDUAL) == list(range(num_frames))
-    assert read_frames(bag, TOPIC_RECONSTRUCTED) == list(range(num_frames))
-    info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    recovered = tmp_path / "killed.recovered"
+    assert report.path == str(recovered) and report.messages_by_topic[TOPIC_TRUE_RESIDUAL] == num_frames
+    assert read_frames(recovered, TOPIC_TRUE_RESIDUAL) == list(range(num_frames))
+    assert read_frames(recovered, TOPIC_RECONSTRUCTED) == list(range(num_frames))
+    info = yaml.safe_load((recovered / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     assert info["custom_data"][KEY_CONFIG_YAML] == config.read_text()
-    assert json.loads(info["custom_data"][KEY_RECOVERY])["source_file"] == "killed.mcap.truncated"
-    assert (bag / "killed.mcap.truncated").is_file()
-    assert recover_bag(bag) is None          # a finished bag is left alone
+    assert json.loads(info["custom_data"][KEY_RECOVERY])["source_file"] == "killed.mcap"
+    # The bag read is left as it was: recovery writes only the new folder.
+    assert sorted(p.name for p in bag.iterdir()) == files and not (bag / "metadata.yaml").exists()
 
 
 def test_recovery_keeps_exactly_the_complete_chunks(tmp_path):
@@ -99,10 +103,10 @@ def test_recovery_keeps_exactly_the_complete_chunks(tmp_path):
     mcap = tmp_path / "cut" / "cut.mcap"
     with open(mcap, "r+b") as stream:
         stream.truncate(sizes[2] + 100)
-    report = recover_bag(tmp_path / "cut")
+    report = recover_bag(tmp_path / "cut", tmp_path / "rebuilt")
     assert report.message_count == 1500 and report.stopped_by
-    assert read_frames(tmp_path / "cut", TOPIC_TRUE_RESIDUAL) == list(range(1500))
-    info = yaml.safe_load((tmp_path / "cut" / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert read_frames(tmp_path / "rebuilt", TOPIC_TRUE_RESIDUAL) == list(range(1500))
+    info = yaml.safe_load((tmp_path / "rebuilt" / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     assert info["custom_data"]["k"] == "v" and info["message_count"] == 1500
 
 

@@ -1,18 +1,25 @@
 """Offline analysis of run bags: ``eclips_analyze RUN_BAG [RUN_BAG ...] -o OUT``.
 
-For each run: the modal time series of the true residual (``ModalVector`` with
-quantity TRUE_RESIDUAL, the ground-truth residual projected on the control
-basis), of the open-loop disturbance (DISTURBANCE) and of the RTC's estimate
-(RECONSTRUCTED_RESIDUAL); one-sided Welch PSDs [m^2/Hz] before (disturbance)
+For each run: the modal time series of the true residual (the ground-truth
+residual projected on the control basis), of the open-loop disturbance and of
+the RTC's estimate, as the RTC's ``DmCommand`` carries them for the WFS frame
+each command answers (``true_residual_m``, ``true_disturbance_m``,
+``estimate_m``; bags recorded before: ``ModalVector`` with quantity
+TRUE_RESIDUAL, DISTURBANCE, RECONSTRUCTED_RESIDUAL); one-sided Welch PSDs [m^2/Hz] before (disturbance)
 and after (true residual) correction, per mode and in total; rms per mode and
 total; the dark-hole mean normalized intensity over time and its long-exposure
 mean (the paper's Eq. 10, :class:`~eclips_analysis.contrast_model.ModalContrastModel`);
 and, where :func:`predict` can, the analytic model's prediction beside it.
 
-Series are found by message type and ``quantity``, not by topic name, so bags
+Series are found by message type (and ``quantity``), not by topic name, so bags
 written by ``ros2 bag record`` with remapped topics work as long as they carry
-eclips_msgs types. A bag whose writer was killed (no ``metadata.yaml``) is
-rebuilt first with :func:`eclips_analysis.recording.recover_bag`.
+eclips_msgs types. Every MCAP file is read through and its CRCs verified first
+(:func:`eclips_analysis.recording.check_mcap`): a bag with a damaged chunk is
+refused with the file and the chunk's byte offset, never analysed in part. An
+unfinished bag (writer killed: no ``metadata.yaml``; or an MCAP cut short or
+with a damaged summary) is rebuilt from its complete chunks with
+:func:`eclips_analysis.recording.recover_bag` into a temporary folder (or
+``--recovered-dir``), never into the bag itself, and that copy is analysed.
 
 Runs with holes (a node killed, frames lost, spans marked invalid) are read as
 they are: the loop events of the bag (``eclips_msgs/msg/LoopEvent``) are listed,
@@ -25,25 +32,33 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import yaml
-from rosbags.highlevel import AnyReader
+from rosbags.highlevel import AnyReader, AnyReaderError
+from rosbags.rosbag2 import ReaderError
 from rosbags.typesys import Stores, get_typestore
 from scipy.signal import welch
 from tqdm import tqdm
 
 from .contrast_model import ModalContrastModel, stand_in_model
 from .loop_events import LoopEvent
-from .recording import KEY_CONFIG_YAML, KEY_GAPS, METADATA_FILENAME, RecoveryReport, recover_bag
+from .recording import (KEY_CONFIG_YAML, KEY_GAPS, METADATA_FILENAME, RecoveryError, RecoveryReport,
+                        check_mcap, recover_bag)
 
+DM_COMMAND = "eclips_msgs/msg/DmCommand"
 MODAL_VECTOR = "eclips_msgs/msg/ModalVector"
 LOOP_EVENT = "eclips_msgs/msg/LoopEvent"
 #: Roles of the series, by the ModalVector constant naming their quantity.
 ROLES = {"residual": "TRUE_RESIDUAL", "disturbance": "DISTURBANCE",
          "reconstructed": "RECONSTRUCTED_RESIDUAL"}
+#: The same roles in a DmCommand, by field. Its command (values_m) is not analysed:
+#: the report compares the residual with the disturbance and the estimate with the truth.
+DM_COMMAND_FIELDS = {"residual": "true_residual_m", "disturbance": "true_disturbance_m",
+                     "reconstructed": "estimate_m"}
 CORONAGRAPHS = ("auto", "stand_in", "aplc", "perfect")
 
 
@@ -53,14 +68,17 @@ class NotAnEclipsRun(ValueError):
 
 @dataclass
 class ModalRecord:
-    """One ModalVector series as recorded, in frame order.
+    """One modal series as recorded, in frame order.
 
     Attributes
     ----------
     topic, quantity, basis_id : str
+        ``quantity``: the ModalVector quantity, or the DmCommand field it came from.
     frame_index : ndarray of int, shape (T,)
+        WFS frame (``DmCommand.answers_frame_index``, ``ModalVector.frame_index``).
     time_s : ndarray, shape (T,)
-        Header stamps (simulated or wall-clock time).
+        The frame's exposure end (DmCommand) or header stamp (ModalVector), in
+        simulated or wall-clock time.
     coefficients_m : ndarray, shape (T, K)
     bag_time_ns : ndarray of int, shape (T,)
         Receive times stored in the bag (the time base of recorded gaps).
@@ -86,6 +104,7 @@ class RunData:
     gaps: list = field(default_factory=list)
     events: list[LoopEvent] = field(default_factory=list)
     recovery: RecoveryReport | None = None
+    recovery_reason: str = ""
 
     @property
     def config(self) -> dict | None:
@@ -94,86 +113,199 @@ class RunData:
         return yaml.safe_load(text) if text else None
 
 
-def _collect(reader, connections, progress: bool, name: str) -> dict[str, dict]:
+def _modal_vector_series(msg, roles_by_quantity: dict):
+    """``(role, quantity, frame, time_s, values)`` of a ModalVector (unknown quantities as their role)."""
+    yield (roles_by_quantity.get(msg.quantity, msg.quantity), msg.quantity, msg.frame_index,
+           msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec, msg.coefficients_m)
+
+
+def _dm_command_series(msg, _=None):
+    """The series a DmCommand carries for the WFS frame it answers (none in a safe state)."""
+    if msg.safe_state:
+        return  # answers no new frame: its estimate is empty and its truth repeats
+    for role, name in DM_COMMAND_FIELDS.items():
+        values = getattr(msg, name)
+        if len(values):
+            yield role, name, msg.answers_frame_index, msg.exposure_end_s, values
+
+
+def _collect(reader, connections, series, context, progress: bool, name: str) -> dict[str, dict]:
+    """Rows of every series in ``connections``, by role: ``series(msg, context)`` says which."""
     raw = {}
     total = sum(c.msgcount for c in connections)
     for connection, bag_time_ns, data in tqdm(reader.messages(connections=connections), total=total,
                                               unit="msg", disable=not progress, desc=name):
         msg = reader.deserialize(data, connection.msgtype)
-        entry = raw.setdefault(msg.quantity, {"topic": connection.topic, "basis_id": msg.basis_id,
-                                              "rows": []})
-        entry["rows"].append((msg.frame_index, msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec,
-                              bag_time_ns, np.array(msg.coefficients_m, dtype=float)))
+        for role, quantity, frame, time_s, values in series(msg, context):
+            entry = raw.setdefault(role, {"topic": connection.topic, "quantity": quantity,
+                                          "basis_id": msg.basis_id, "rows": []})
+            entry["rows"].append((frame, time_s, bag_time_ns, np.array(values, dtype=float)))
     return raw
 
 
-def load_run(path: str | Path, *, recover: bool = True, progress: bool = False) -> RunData:
+def read_metadata(path: Path) -> dict:
+    """``rosbag2_bagfile_information`` of a bag's ``metadata.yaml``.
+
+    Raises
+    ------
+    NotAnEclipsRun
+        Not YAML, or not the rosbag2 layout (the message names the file and the fault).
+    """
+    file = path / METADATA_FILENAME
+    try:
+        document = yaml.safe_load(file.read_text("utf8"))
+    except yaml.YAMLError as error:
+        mark = getattr(error, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise NotAnEclipsRun(f"{file}: not valid YAML{where}: "
+                             f"{getattr(error, 'problem', None) or error}") from None
+    except UnicodeDecodeError as error:
+        raise NotAnEclipsRun(f"{file}: not UTF-8 text ({error.reason} at byte {error.start})") from None
+    info = document.get("rosbag2_bagfile_information") if isinstance(document, dict) else None
+    if not isinstance(info, dict) or not isinstance(info.get("relative_file_paths"), list):
+        raise NotAnEclipsRun(f"{file}: not a rosbag2 metadata file (no rosbag2_bagfile_information "
+                             "with relative_file_paths)")
+    return info
+
+
+def _why_recover(path: Path) -> str:
+    """Why the bag must be rebuilt before reading, or ``""`` when it is finished and whole.
+
+    Every MCAP file is read through and its CRCs checked (`check_mcap`).
+
+    Raises
+    ------
+    NotAnEclipsRun
+        Not a bag folder, a bad ``metadata.yaml``, a listed file missing.
+    CorruptBagError
+        A damaged MCAP file (named, with the offset of the damage).
+    """
+    if not path.is_dir():
+        raise NotAnEclipsRun(f"{path}: not a rosbag2 bag directory ("
+                             + ("a file: give the folder that holds it)" if path.exists()
+                                else "no such directory)"))
+    if not (path / METADATA_FILENAME).is_file():
+        if not any(path.glob("*.mcap")):
+            raise NotAnEclipsRun(f"{path}: no {METADATA_FILENAME} and no .mcap file")
+        return f"no {METADATA_FILENAME} (the writer did not finish)"
+    for name in read_metadata(path)["relative_file_paths"]:
+        file = path / str(name)
+        if not file.is_file():
+            raise NotAnEclipsRun(f"{path / METADATA_FILENAME} lists {name}, which is missing")
+        if file.suffix == ".mcap":
+            check = check_mcap(file)
+            if check.unfinished:
+                return f"{file}: {check.unfinished}"
+    return ""
+
+
+def load_run(path: str | Path, *, recover: bool = True, recovered_dir: str | Path | None = None,
+             progress: bool = False) -> RunData:
     """Read the modal series of one run bag.
+
+    The series come from the RTC's ``DmCommand`` messages (estimate and ground
+    truth of the frame each answers) or, in bags recorded before those carried
+    them, from ``ModalVector`` messages. Every MCAP file is verified first
+    (`check_mcap`): a damaged chunk is refused, never read. A bag that is
+    unfinished (no ``metadata.yaml``, or an MCAP cut short or with a damaged
+    summary) is rebuilt by `recover_bag` from its complete chunks, into another
+    folder: the bag itself is never written to.
 
     Parameters
     ----------
     path : path
         rosbag2 bag directory (MCAP or sqlite3).
     recover : bool
-        Rebuild a bag without ``metadata.yaml`` with `recover_bag` first.
+        Rebuild an unfinished bag first (else refuse it).
+    recovered_dir : path, optional
+        Folder to keep the rebuilt bag in (as ``<recovered_dir>/<bag name>``);
+        by default it goes to a temporary folder, removed once read.
     progress : bool
         tqdm bar over the messages.
 
     Raises
     ------
     NotAnEclipsRun
-        Not a bag, or no ModalVector series with a true residual; the message
-        names what is missing and what the bag holds.
+        Not a bag, an unreadable bag, or no series with a true residual; the
+        message names what is missing and what the bag holds.
+    CorruptBagError
+        A damaged MCAP file: the message names the file and the byte offset.
+    RecoveryError
+        An unfinished bag with nothing to rebuild.
     """
     path = Path(path)
-    if not path.is_dir():
-        raise NotAnEclipsRun(f"{path}: not a rosbag2 bag directory")
-    recovery = None
-    if not (path / METADATA_FILENAME).is_file():
-        if not recover or not any(path.glob("*.mcap*")):
-            raise NotAnEclipsRun(f"{path}: no {METADATA_FILENAME}"
-                                 + ("" if recover else " (recovery disabled)")
-                                 + ("" if any(path.glob("*.mcap*")) else " and no .mcap file"))
-        recovery = recover_bag(path, progress=progress)
-    with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
-        found = sorted({f"{c.topic} [{c.msgtype}]" for c in reader.connections})
-        modal = [c for c in reader.connections if c.msgtype == MODAL_VECTOR]
-        if not modal:
-            raise NotAnEclipsRun(f"{path}: cannot analyse: no {MODAL_VECTOR} topic "
-                                 f"(the bag holds: {', '.join(found) or 'nothing'})")
-        constants = reader.typestore.types[MODAL_VECTOR]
-        raw = _collect(reader, modal, progress, path.name)
-        event_connections = [c for c in reader.connections if c.msgtype == LOOP_EVENT]
-        events = []
-        if event_connections:  # no connections at all would mean all of them to rosbags
-            events = sorted((LoopEvent.from_msg(reader.deserialize(data, LOOP_EVENT))
-                             for _, _, data in reader.messages(connections=event_connections)),
-                            key=lambda e: e.stamp_ns)
+    reason = _why_recover(path)
+    if not reason:
+        return _read_run(path, path, progress)
+    if not recover:
+        raise NotAnEclipsRun(f"{path}: unfinished bag: {reason} (recovery disabled)")
+    if recovered_dir is not None:
+        return _recover_and_read(path, Path(recovered_dir) / path.name, reason, progress)
+    with tempfile.TemporaryDirectory(prefix="eclips-recovered-") as folder:
+        return _recover_and_read(path, Path(folder) / path.name, reason, progress)
+
+
+def _recover_and_read(path: Path, output: Path, reason: str, progress: bool) -> RunData:
+    try:
+        recovery = recover_bag(path, output, progress=progress)
+    except OSError as error:
+        raise NotAnEclipsRun(f"{path}: unfinished bag ({reason}); its recovered copy cannot be written to "
+                             f"{output}: {error.strerror or error} (name another folder with "
+                             "--recovered-dir)") from None
+    return _read_run(path, output, progress, recovery=recovery, recovery_reason=reason)
+
+
+def _read_run(path: Path, bag: Path, progress: bool, recovery: RecoveryReport | None = None,
+              recovery_reason: str = "") -> RunData:
+    """The series of ``bag`` (the run at ``path``, or its recovered copy)."""
+    try:
+        with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+            found = sorted({f"{c.topic} [{c.msgtype}]" for c in reader.connections})
+            commands = [c for c in reader.connections if c.msgtype == DM_COMMAND]
+            modal = [c for c in reader.connections if c.msgtype == MODAL_VECTOR]
+            raw = {}
+            if commands:
+                raw = _collect(reader, commands, _dm_command_series, None, progress, path.name)
+            if "residual" not in raw and modal:
+                constants = reader.typestore.types[MODAL_VECTOR]
+                roles = {getattr(constants, const): role for role, const in ROLES.items()}
+                raw = _collect(reader, modal, _modal_vector_series, roles, progress, path.name)
+            event_connections = [c for c in reader.connections if c.msgtype == LOOP_EVENT]
+            events = []
+            if event_connections:  # no connections at all would mean all of them to rosbags
+                events = sorted((LoopEvent.from_msg(reader.deserialize(data, LOOP_EVENT))
+                                 for _, _, data in reader.messages(connections=event_connections)),
+                                key=lambda e: e.stamp_ns)
+    except (AnyReaderError, ReaderError) as error:
+        raise NotAnEclipsRun(f"{bag}: rosbags cannot read the bag: {error}") from None
+    if not commands and not modal:
+        raise NotAnEclipsRun(f"{path}: cannot analyse: no {DM_COMMAND} topic and no {MODAL_VECTOR} topic "
+                             f"(the bag holds: {', '.join(found) or 'nothing'})")
+    if "residual" not in raw:
+        quantities = sorted({entry["quantity"] for entry in raw.values()})
+        raise NotAnEclipsRun(
+            f"{path}: cannot analyse: no true residual: no {DM_COMMAND} outside a safe state with "
+            f"true_residual_m, no {MODAL_VECTOR} with quantity TRUE_RESIDUAL; series found: "
+            f"{quantities or 'none'} on {', '.join(c.topic for c in commands + modal)}")
     # rosbags' unified Reader does not expose custom_data; metadata.yaml is rosbag2's documented format.
-    info = yaml.safe_load((path / METADATA_FILENAME).read_text("utf8"))["rosbag2_bagfile_information"]
-    custom_data = dict(info.get("custom_data") or {})
-    quantities = {role: getattr(constants, const) for role, const in ROLES.items()}
-    if quantities["residual"] not in raw:
-        raise NotAnEclipsRun(f"{path}: cannot analyse: no {MODAL_VECTOR} with quantity "
-                             f"'{quantities['residual']}' (TRUE_RESIDUAL); quantities found: "
-                             f"{sorted(raw) or 'none'} on {', '.join(c.topic for c in modal)}")
+    custom_data = dict(read_metadata(bag).get("custom_data") or {})
     records = {}
-    for role, quantity in quantities.items():
-        if quantity not in raw:
+    for role in ROLES:
+        if role not in raw:
             continue
-        entry = raw[quantity]
+        entry = raw[role]
         rows = sorted(entry["rows"], key=lambda r: r[0])
         sizes = {r[3].size for r in rows}
         if len(sizes) != 1:
             raise NotAnEclipsRun(f"{path}: {entry['topic']} changes its number of modes ({sorted(sizes)})")
         records[role] = ModalRecord(
-            topic=entry["topic"], quantity=quantity, basis_id=entry["basis_id"],
+            topic=entry["topic"], quantity=entry["quantity"], basis_id=entry["basis_id"],
             frame_index=np.array([r[0] for r in rows], dtype=np.int64),
             time_s=np.array([r[1] for r in rows]), bag_time_ns=np.array([r[2] for r in rows], dtype=np.int64),
             coefficients_m=np.stack([r[3] for r in rows]))
     gaps = json.loads(custom_data.get(KEY_GAPS, "[]"))
     return RunData(path=path, name=path.name, custom_data=custom_data, records=records, gaps=gaps,
-                   events=events, recovery=recovery)
+                   events=events, recovery=recovery, recovery_reason=recovery_reason)
 
 
 def frame_rate_hz(record: ModalRecord) -> float:
@@ -550,7 +682,8 @@ def analyze_run(run: RunData, model: ModalContrastModel, model_label: str, *, ra
         "contrast_model": model_label, "contrast_window_s": contrast_window_s,
         "prediction": prediction, "gaps": run.gaps,
         "recovered": None if run.recovery is None else {
-            "messages": run.recovery.message_count, "stopped_by": run.recovery.stopped_by},
+            "messages": run.recovery.message_count, "stopped_by": run.recovery.stopped_by,
+            "reason": run.recovery_reason},
         "has_config": run.config is not None,
     }
     return RunAnalysis(name=run.name, path=str(run.path), basis_id=basis_id, rate_hz=rate_hz,
@@ -578,7 +711,10 @@ def main(argv=None) -> int:
     parser.add_argument("--contrast-window-s", type=float, default=1.0,
                         help="averaging window of the contrast-vs-time curve [s]")
     parser.add_argument("--no-recover", action="store_true",
-                        help="refuse bags without metadata.yaml instead of rebuilding them")
+                        help="refuse unfinished bags instead of rebuilding them")
+    parser.add_argument("--recovered-dir", default=None,
+                        help="keep rebuilt copies of unfinished bags here (default: a temporary folder, "
+                             "removed after reading; the bag itself is never written to)")
     parser.add_argument("--progress", action="store_true", help="show progress bars")
     args = parser.parse_args(argv)
     if args.contrast_window_s <= 0 or (args.nperseg is not None and args.nperseg < 2):
@@ -586,15 +722,17 @@ def main(argv=None) -> int:
     analyses, models = [], {}
     try:
         for bag in args.bags:
-            run = load_run(bag, recover=not args.no_recover, progress=args.progress)
+            run = load_run(bag, recover=not args.no_recover, recovered_dir=args.recovered_dir,
+                           progress=args.progress)
             num_modes = run.records["residual"].coefficients_m.shape[1]
             basis = args.basis or basis_file_of(run.config)
             if (num_modes, basis) not in models:
                 models[num_modes, basis] = build_contrast_model(args.coronagraph, num_modes, basis)
             analyses.append(analyze_run(run, *models[num_modes, basis], rate_hz=args.rate_hz,
                                         nperseg=args.nperseg, contrast_window_s=args.contrast_window_s))
-    except (NotAnEclipsRun, ValueError, OSError) as error:
-        print(f"eclips_analyze: {error}", file=sys.stderr)
+    except (NotAnEclipsRun, RecoveryError, ValueError, OSError) as error:
+        # One line, whatever the library put in the message.
+        print(f"eclips_analyze: {' '.join(str(error).split())}", file=sys.stderr)
         return 2
     outputs = write_outputs(analyses, args.output_dir)
     print(f"eclips_analyze: {len(analyses)} run(s) analysed; report {outputs['report']}")

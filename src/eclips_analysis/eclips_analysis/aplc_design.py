@@ -26,8 +26,11 @@ in lambda0/D at the centre wavelength lambda0; at wavelength lambda the
 Fourier kernel is exp(-2 pi i (lambda0/lambda) x.u).
 
 Run ``python -m eclips_analysis.aplc_design`` (or call :func:`design_main`) to
-write ``eclips_analysis/data/aplc_luvoir_a_64px.npz``; the design is committed,
-and nothing at run time or in tests solves the LP again.
+write a design, by default ``aplc_luvoir_a_64px.npz`` in the current folder
+(``--output PATH`` elsewhere). The design the project uses,
+``eclips_analysis/data/aplc_luvoir_a_64px.npz``, is committed, and nothing at
+run time or in tests solves the LP again; it is replaced only with
+``--replace-committed``.
 """
 from __future__ import annotations
 
@@ -301,9 +304,16 @@ def load_design(path: str | Path = DEFAULT_DESIGN_PATH) -> tuple[AplcSpec, np.nd
 
 
 def design_main(argv=None) -> Path:
-    """Command line: design the APLC and write the npz (skipped if cached unless --force)."""
+    """Command line: design the APLC and write the npz (skipped if it exists unless --force).
+
+    The committed design (`DEFAULT_DESIGN_PATH`) is written only with
+    ``--replace-committed``: a redesign is compared before it replaces it.
+    """
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--output", type=Path, default=DEFAULT_DESIGN_PATH)
+    parser.add_argument("--output", type=Path, default=None,
+                        help=f"npz to write (default: ./{DEFAULT_DESIGN_PATH.name})")
+    parser.add_argument("--replace-committed", action="store_true",
+                        help=f"write the committed design {DEFAULT_DESIGN_PATH} instead")
     parser.add_argument("--grid-size-px", type=int, default=AplcSpec.grid_size_px)
     parser.add_argument("--num-wavelengths", type=int, default=AplcSpec.num_wavelengths)
     parser.add_argument("--bandwidth", type=float, default=AplcSpec.fractional_bandwidth)
@@ -311,6 +321,14 @@ def design_main(argv=None) -> Path:
     parser.add_argument("--focal-sampling", type=float, default=AplcSpec.focal_sampling_per_lod)
     parser.add_argument("--force", action="store_true", help="redesign even if the file exists")
     args = parser.parse_args(argv)
+    if args.replace_committed:
+        if args.output is not None:
+            parser.error("--replace-committed writes the committed design: give no --output with it")
+        args.output = DEFAULT_DESIGN_PATH
+    elif args.output is None:
+        args.output = Path(DEFAULT_DESIGN_PATH.name)
+    elif args.output.resolve() == DEFAULT_DESIGN_PATH.resolve():
+        parser.error(f"{args.output} is the committed design: pass --replace-committed to replace it")
     if args.output.exists() and not args.force:
         print(f"{args.output} exists; use --force to redesign")
         return args.output

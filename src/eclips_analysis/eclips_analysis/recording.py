@@ -6,6 +6,11 @@ one ``.mcap`` with profile ``ros2``, zstd chunk compression, message definitions
 and ``offered_qos_profiles`` per channel). The run configuration (parameter YAML,
 seeds, package versions, git commit) goes into rosbag2's ``custom_data``.
 
+rosbags leaves every CRC of the MCAP format at 0 ("not computed");
+:class:`CrcMcapWriter` fills in the chunk, data-section and summary CRCs, and
+:func:`check_mcap` verifies them (and finds a cut or damaged file before rosbags
+trips over it).
+
 A killed writer, or one whose disk filled up (the first failed write closes
 the file where it is: a file with a torn record in its middle could not be read
 past it), leaves an MCAP without summary or ``metadata.yaml``, which rosbag2 and
@@ -17,12 +22,14 @@ rosbags refuse. Two things make such a bag recoverable:
   file ``run_info.json`` from the start: rosbag2 readers open only the files that
   ``metadata.yaml`` lists, so it disturbs nobody.
 
-:func:`recover_bag` then rewrites the complete chunks as a finished bag.
+:func:`recover_bag` then rewrites the complete chunks as a finished bag, in
+another folder: the bag it reads is never modified (its disk may be the full one).
 """
 from __future__ import annotations
 
 import contextlib
 import enum
+import io
 import json
 import os
 import shutil
@@ -30,6 +37,7 @@ import struct
 import subprocess
 import tempfile
 import time
+import zlib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from importlib import metadata as importlib_metadata
@@ -37,8 +45,8 @@ from pathlib import Path
 
 import yaml
 from mcap.exceptions import McapError
-from mcap.records import Channel, Message, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Schema
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
                                 QosReliability, QosTime)
 from rosbags.rosbag2 import StoragePlugin, Writer
@@ -54,7 +62,8 @@ from .loop_events import FrameGaps, LoopEvent
 
 RUN_INFO_FILENAME = "run_info.json"
 METADATA_FILENAME = "metadata.yaml"
-TRUNCATED_SUFFIX = ".truncated"
+RECOVERED_SUFFIX = ".recovered"
+MCAP_MAGIC = b"\x89MCAP0\r\n"
 #: custom_data keys written by the recorder (values are strings, as rosbag2 requires).
 KEY_CONFIG_YAML = "eclips.config_yaml"
 KEY_CONFIG_FILE = "eclips.config_file"
@@ -72,6 +81,10 @@ VERSIONED_DISTRIBUTIONS = ("rosbags", "mcap", "numpy", "scipy", "hcipy", "ros-ja
                            "eclips_disturbance", "eclips_wfs", "eclips_rtc", "eclips_dm")
 # rosbag2's encoding of an unset (infinite) QoS duration.
 _INFINITE = QosTime(sec=9223372036, nsec=854775807)
+# Chunk record: opcode, length, start time, end time, uncompressed size, then the CRC.
+_CHUNK_CRC_OFFSET = 1 + 8 + 3 * 8
+# Footer record: opcode, length, summary start, summary offset start, summary CRC.
+_FOOTER_SIZE = 1 + 8 + 8 + 8 + 4
 
 
 class WriteResult(enum.Enum):
@@ -235,6 +248,102 @@ def run_configuration(config_yaml: str = "", config_file: str = "", run_name: st
     return data
 
 
+class CrcMcapWriter(McapWriter):
+    """rosbags' MCAP writer with the CRCs that it leaves 0: chunk, data section and summary.
+
+    rosbags 0.11 writes every CRC field of the format as 0 ("not computed"), so a
+    flipped byte passes every reader. The records are built by rosbags as before,
+    into memory (:class:`_Staged`, whose offsets are those of the file), the CRC
+    fields are filled in, and the bytes go to the file. The running CRC of the
+    data section is kept as the bytes are written, so closing reads nothing back.
+    """
+
+    def __init__(self, path: Path, compression: CompressionMode) -> None:
+        super().__init__(path, compression)
+        # rosbags writes the magic and the header record straight to the file.
+        self.bio.flush()
+        self.data_crc = zlib.crc32(self.path.read_bytes())
+
+    def close_chunk(self) -> None:
+        """Write the pending chunk and its message indexes, the chunk's CRC filled in."""
+        crc = zlib.crc32(self.chunk.bio.getbuffer())
+        pending, file = self.chunk, self.bio
+        self.bio = staged = _Staged(file.tell())
+        try:
+            super().close_chunk()
+        finally:
+            self.bio = file
+        data = bytearray(staged.getvalue())
+        struct.pack_into("<I", data, _CHUNK_CRC_OFFSET, crc)
+        try:
+            file.write(data)
+        except OSError:
+            # As rosbags leaves it on a failed write: the chunk still pending, not indexed
+            # (RunRecorder counts its messages failed).
+            self.chunk = pending
+            self.chunks.pop()
+            raise
+        self.data_crc = zlib.crc32(data, self.data_crc)
+
+    def close(self, version: int, metadata: str) -> None:
+        """Write metadata, DataEnd, summary and footer with their CRCs, and close the file."""
+        if self.chunk.bio.tell():
+            self.close_chunk()
+        file = self.bio
+        self.bio = staged = _Staged(file.tell())
+        try:
+            super().close(version, metadata)
+        finally:
+            self.bio = file
+        tail = bytearray(staged.getvalue())
+        # rosbags writes: metadata record, DataEnd, summary, footer, magic.
+        data_end = 9 + struct.unpack_from("<Q", tail, 1)[0]
+        footer = len(tail) - len(MCAP_MAGIC) - _FOOTER_SIZE
+        if tail[0] != 0x0C or tail[data_end] != 0x0F or tail[footer] != 0x02:
+            raise RuntimeError("rosbags' MCAP layout at close is not the one CrcMcapWriter knows")
+        struct.pack_into("<I", tail, data_end + 9, zlib.crc32(tail[:data_end], self.data_crc))
+        summary_start = struct.unpack_from("<Q", tail, footer + 9)[0] - staged.base
+        # The summary CRC covers the summary and the footer up to the CRC field itself.
+        struct.pack_into("<I", tail, footer + 25, zlib.crc32(tail[summary_start:footer + 25]))
+        file.write(tail)
+        file.close()
+
+
+class _Staged(io.BytesIO):
+    """In-memory stand-in for the bag file: ``tell`` gives file offsets, ``close`` keeps the bytes."""
+
+    def __init__(self, base: int) -> None:
+        super().__init__()
+        self.base = base
+
+    def tell(self) -> int:
+        return self.base + super().tell()
+
+    def close(self) -> None:
+        """Kept open: the bytes are read after rosbags "closes" the file."""
+
+
+class _CrcWriter(Writer):
+    STORAGE_PLUGINS = {**Writer.STORAGE_PLUGINS, StoragePlugin.MCAP: CrcMcapWriter}
+
+
+def open_bag_writer(path: str | Path, *, compress: bool = True) -> Writer:
+    """An opened rosbags writer of a rosbag2 v9 MCAP bag whose records carry CRCs.
+
+    Parameters
+    ----------
+    path : path
+        Bag directory to create.
+    compress : bool
+        zstd chunk compression (rosbag2's ``storage`` mode for MCAP).
+    """
+    writer = _CrcWriter(path, version=9, storage_plugin=StoragePlugin.MCAP)
+    if compress:
+        writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+    writer.open()
+    return writer
+
+
 def eclips_typestore(msgtypes: Iterable[str]) -> Typestore:
     """Jazzy typestore with the ``eclips_msgs`` types among ``msgtypes`` registered."""
     names = tuple(sorted({t.rsplit("/", 1)[-1] for t in msgtypes if t.startswith("eclips_msgs/")}))
@@ -311,11 +420,7 @@ class RunRecorder:
         if self.path.exists():
             raise FileExistsError(f"bag path {self.path} exists already")
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
-        if self.compress:
-            # STORAGE mode is MCAP chunk compression (zstd), as rosbag2 does it.
-            writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
-        writer.open()
+        writer = open_bag_writer(self.path, compress=self.compress)
         for spec in self.topics.values():
             self._connections[spec.topic] = writer.add_connection(
                 spec.topic, spec.msgtype, typestore=self.typestore, offered_qos_profiles=[spec.qos])
@@ -507,14 +612,180 @@ class RunRecorder:
         tmp.replace(self.path / RUN_INFO_FILENAME)
 
 
-# -- recovery -------------------------------------------------------------
+# -- integrity and recovery ---------------------------------------------------
 class RecoveryError(RuntimeError):
     """A bag that cannot be rebuilt (no MCAP file, nothing complete in it)."""
 
 
+class CorruptBagError(RecoveryError):
+    """A bag file whose content is damaged: a CRC that does not match, or a record that
+    cannot be read inside a file that is complete. Neither read nor rebuilt."""
+
+
+class _Incomplete(Exception):
+    """The records end before the file does: a cut (killed writer) or a damaged record."""
+
+    def __init__(self, offset: int, error: Exception) -> None:
+        super().__init__(f"record at byte {offset}: {type(error).__name__}" + (f" {error}" if str(error) else ""))
+        self.offset = offset
+
+
+class _FileSpan:
+    """A binary file whose reads never ask for more than is left in it.
+
+    A damaged length field (4 flipped bytes) would otherwise make mcap allocate
+    up to 2^64 bytes (``MemoryError``) before finding that the file is shorter.
+    """
+
+    def __init__(self, stream, size: int) -> None:
+        self._stream, self._size = stream, size
+
+    def read(self, length: int) -> bytes:
+        return self._stream.read(max(0, min(length, self._size - self._stream.tell())))
+
+    def tell(self) -> int:
+        return self._stream.tell()
+
+
+def _mcap_records(stream, size: int, name: str | Path):
+    """``(offset, record)`` of an MCAP file in file order, each chunk checked and opened.
+
+    A Chunk is yielded, then the records inside it with the chunk's offset.
+
+    Raises
+    ------
+    CorruptBagError
+        Empty file, no MCAP magic, a chunk whose CRC does not match or which cannot
+        be decompressed, or a data section whose CRC does not match.
+    _Incomplete
+        The records stop before the end of the file.
+    """
+    head = stream.read(len(MCAP_MAGIC))
+    if not head:
+        raise CorruptBagError(f"{name}: empty file (0 bytes)")
+    if head != MCAP_MAGIC:
+        raise CorruptBagError(f"{name}: not an MCAP file (starts with {head!r})")
+    stream.seek(0)
+    reader = StreamReader(_FileSpan(stream, size), emit_chunks=True, validate_crcs=True,
+                          record_size_limit=size)
+    records = reader.records
+    offset = len(MCAP_MAGIC)
+    while True:
+        try:
+            record = next(records)
+        except StopIteration:
+            return
+        except CRCValidationError as error:  # chunks are opened below: this is DataEnd's
+            raise CorruptBagError(
+                f"{name}: data section CRC mismatch (DataEnd record at byte {offset}: stored "
+                f"{error.expected:#010x}, computed {error.actual:#010x}): a record between the "
+                "chunks is damaged") from None
+        except (McapError, struct.error, ValueError) as error:
+            raise _Incomplete(offset, error) from None
+        yield offset, record
+        if isinstance(record, Chunk):
+            try:
+                inner = breakup_chunk(record, validate_crc=True)
+            except CRCValidationError as error:
+                raise CorruptBagError(
+                    f"{name}: chunk at byte {offset} is damaged: CRC mismatch (stored "
+                    f"{error.expected:#010x}, computed {error.actual:#010x})") from None
+            # Whatever the decompressor or the record parser raises, the chunk's bytes are bad.
+            except Exception as error:  # noqa: BLE001
+                raise CorruptBagError(f"{name}: chunk at byte {offset} is damaged: cannot be opened "
+                                      f"({type(error).__name__}: {error})") from None
+            for inner_record in inner:
+                yield offset, inner_record
+        offset = stream.tell()
+
+
+@dataclass
+class McapCheck:
+    """What :func:`check_mcap` found in one MCAP file.
+
+    Attributes
+    ----------
+    chunks, chunks_with_crc : int
+        Chunks read, and those of them whose CRC was verified (0 means "not
+        computed" in MCAP: rosbags before this project's writer, some other writers).
+    data_crc_verified, summary_crc_verified : bool
+    unfinished : str
+        Empty for a complete file; otherwise why it needs :func:`recover_bag`
+        (it ends inside a record, or its summary or footer is damaged). The data
+        section before that point was read and verified.
+    """
+
+    path: str
+    size: int
+    chunks: int = 0
+    chunks_with_crc: int = 0
+    data_crc_verified: bool = False
+    summary_crc_verified: bool = False
+    unfinished: str = ""
+
+
+def check_mcap(path: str | Path) -> McapCheck:
+    """Read an MCAP file through and verify every CRC it carries.
+
+    Chunk CRCs, the data-section CRC (DataEnd) and the summary CRC (footer) are
+    checked where they are not 0, and the footer must point at the summary that
+    follows DataEnd. A file that ends inside the data section without the MCAP
+    end magic was cut (a killed writer, a full disk): ``unfinished`` says where.
+    A file with its end magic whose data section cannot be read through is
+    damaged, not cut.
+
+    Raises
+    ------
+    CorruptBagError
+        Damaged content (see :func:`_mcap_records`), naming the file and the byte
+        offset of the chunk or record.
+    """
+    path = Path(path)
+    size = path.stat().st_size
+    check = McapCheck(path=str(path), size=size)
+    summary_start = footer_offset = None
+    footer = None
+    with path.open("rb") as stream:
+        try:
+            for offset, record in _mcap_records(stream, size, path):
+                if isinstance(record, Chunk):
+                    check.chunks += 1
+                    check.chunks_with_crc += record.uncompressed_crc != 0
+                elif isinstance(record, DataEnd):
+                    check.data_crc_verified = record.data_section_crc != 0
+                    summary_start = stream.tell()
+                elif isinstance(record, Footer):
+                    footer, footer_offset = record, offset
+        except _Incomplete as error:
+            if summary_start is not None:
+                check.unfinished = f"summary or footer damaged ({error}); the data section is whole"
+                return check
+            stream.seek(max(0, size - len(MCAP_MAGIC)))
+            if stream.read() == MCAP_MAGIC:
+                raise CorruptBagError(f"{path}: damaged {error}") from None
+            check.unfinished = f"cut short: the data section ends inside the {error} (file of {size} bytes)"
+            return check
+        if footer is None or summary_start is None:
+            check.unfinished = "no DataEnd record or no footer"
+            return check
+        # Summary records sit between DataEnd and the footer; without any, the footer says 0.
+        if footer.summary_start != (summary_start if summary_start < footer_offset else 0):
+            check.unfinished = (f"footer damaged: it points at byte {footer.summary_start} for the "
+                                f"summary, which starts at byte {summary_start}")
+        elif footer.summary_crc:
+            stream.seek(footer.summary_start)
+            computed = zlib.crc32(stream.read(footer_offset + _FOOTER_SIZE - 4 - footer.summary_start))
+            if computed != footer.summary_crc:
+                check.unfinished = (f"summary CRC mismatch (stored {footer.summary_crc:#010x}, computed "
+                                    f"{computed:#010x}): summary or footer damaged; the data section is whole")
+            else:
+                check.summary_crc_verified = True
+    return check
+
+
 @dataclass
 class RecoveryReport:
-    """What :func:`recover_bag` salvaged."""
+    """What :func:`recover_bag` salvaged, and where it wrote it."""
 
     path: str
     source_file: str
@@ -536,66 +807,83 @@ def _rihs01(msgtype: str, msgdef: str) -> str:
 
 
 def _mcap_source(bag_dir: Path) -> Path:
-    candidates = sorted(bag_dir.glob("*.mcap")) or sorted(bag_dir.glob("*.mcap" + TRUNCATED_SUFFIX))
+    candidates = sorted(bag_dir.glob("*.mcap"))
     if len(candidates) != 1:
         raise RecoveryError(f"{bag_dir}: expected one .mcap file to recover, found "
                             f"{[c.name for c in candidates] or 'none'}")
     return candidates[0]
 
 
-def recover_bag(path: str | Path, *, progress: bool = False) -> RecoveryReport | None:
-    """Rebuild a readable bag from the complete chunks of an MCAP whose writer died.
+def _saved_custom_data(bag_dir: Path) -> dict:
+    """custom_data of ``metadata.yaml`` if it is readable (written at close: final counters),
+    else of ``run_info.json`` (written by the recorder from the start)."""
+    with contextlib.suppress(OSError, yaml.YAMLError, TypeError, AttributeError):
+        info = yaml.safe_load((bag_dir / METADATA_FILENAME).read_text("utf8"))
+        return dict(info["rosbag2_bagfile_information"].get("custom_data") or {})
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        return dict(json.loads((bag_dir / RUN_INFO_FILENAME).read_text("utf8")).get("custom_data", {}))
+    return {}
+
+
+def recover_bag(path: str | Path, output: str | Path | None = None, *,
+                progress: bool = False) -> RecoveryReport:
+    """Rebuild a readable bag, elsewhere, from the complete chunks of an unfinished MCAP.
 
     The records are read in file order with mcap's non-seeking ``StreamReader``
-    (it needs no summary) until the first incomplete record; schemas, channels
-    and messages are rewritten with rosbags into a new MCAP with summary, and
-    ``metadata.yaml`` is written last (its presence marks a finished bag). The
-    original file is kept beside it as ``<name>.mcap.truncated``; custom_data
-    comes from ``run_info.json`` when the recorder left one.
+    (it needs no summary), every chunk CRC checked, until the first incomplete
+    record; schemas, channels and messages are rewritten with rosbags into a new
+    bag with summary and CRCs. Nothing in ``path`` is modified: the new bag is
+    built in a temporary folder beside ``output`` and renamed to it when
+    finished, so ``output`` is either absent or whole. custom_data comes from
+    the bag's ``metadata.yaml`` when readable, else from ``run_info.json``.
 
     Parameters
     ----------
     path : path
-        The bag directory.
+        The bag directory to read (one ``.mcap`` file).
+    output : path, optional
+        Bag directory to create; ``<path>.recovered`` beside it by default.
     progress : bool
         Show a tqdm progress bar over the bytes read.
 
     Returns
     -------
-    RecoveryReport or None
-        None when the bag has a ``metadata.yaml`` already (nothing to do).
+    RecoveryReport
+        ``path`` is the recovered bag.
 
     Raises
     ------
     RecoveryError
-        No single MCAP file in the folder, or not one complete message in it.
+        No single MCAP file in the folder, ``output`` exists, or not one complete
+        message in the file.
+    CorruptBagError
+        A chunk before the cut is damaged (CRC mismatch): refused, not skipped.
+    OSError
+        ``output`` cannot be written (e.g. its disk is full).
     """
     from tqdm import tqdm
 
     bag_dir = Path(path)
-    if (bag_dir / METADATA_FILENAME).is_file():
-        return None
     if not bag_dir.is_dir():
         raise RecoveryError(f"{bag_dir} is not a bag directory")
+    output = Path(output) if output is not None else bag_dir.with_name(bag_dir.name + RECOVERED_SUFFIX)
+    if output.exists():
+        raise RecoveryError(f"cannot recover {bag_dir} into {output}: it exists already")
     source = _mcap_source(bag_dir)
-    report = RecoveryReport(path=str(bag_dir), source_file=source.name, file_size=source.stat().st_size)
-    custom_data = {}
-    run_info = bag_dir / RUN_INFO_FILENAME
-    if run_info.is_file():
-        custom_data = json.loads(run_info.read_text("utf8")).get("custom_data", {})
+    report = RecoveryReport(path=str(output), source_file=source.name, file_size=source.stat().st_size)
+    custom_data = _saved_custom_data(bag_dir)
 
-    staging = Path(tempfile.mkdtemp(prefix=f".{bag_dir.name}.recover.", dir=bag_dir.parent))
+    output.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{output.name}.", dir=output.parent))
     try:
-        new_bag = staging / bag_dir.name
-        writer = Writer(new_bag, version=9, storage_plugin=StoragePlugin.MCAP)
-        writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
-        writer.open()
+        new_bag = staging / output.name
+        writer = open_bag_writer(new_bag)
         schemas, connections, topics = {}, {}, {}
         with source.open("rb") as stream, tqdm(total=report.file_size, unit="B", unit_scale=True,
                                                  disable=not progress, desc="recover") as bar:
-            reader = StreamReader(stream, skip_magic=False)
+            offset = 0
             try:
-                for record in reader.records:
+                for offset, record in _mcap_records(stream, report.file_size, source):
                     if isinstance(record, Schema):
                         schemas[record.id] = record
                     elif isinstance(record, Channel):
@@ -611,27 +899,31 @@ def recover_bag(path: str | Path, *, progress: bool = False) -> RecoveryReport |
                         writer.write(connections[record.channel_id], record.log_time, record.data)
                         name = topics[record.channel_id]
                         report.messages_by_topic[name] = report.messages_by_topic.get(name, 0) + 1
+                    elif isinstance(record, (DataEnd, Footer)):
+                        break  # the summary repeats what the data section held
                     position = stream.tell()
                     bar.update(position - report.bytes_read)
                     report.bytes_read = position
-            # A truncated record ends the stream in one of these ways, depending on where the cut falls.
-            except (McapError, struct.error, EOFError, ValueError, KeyError, OSError) as error:
-                report.stopped_by = f"{type(error).__name__}: {error}"
+            except _Incomplete as error:
+                report.stopped_by = str(error)
+            except KeyError as error:  # possible only in a file without CRCs
+                writer.abort()
+                raise CorruptBagError(f"{source}: record at byte {offset} refers to schema or channel "
+                                      f"{error}, which the file never defined") from None
+            except CorruptBagError:
+                writer.abort()
+                raise
         if not report.message_count:
             writer.abort()
-            raise RecoveryError(f"{source}: no complete message to recover ({report.stopped_by})")
+            raise RecoveryError(f"{source}: no complete message to recover ({report.stopped_by or 'none written'})")
         custom_data[KEY_RECOVERY] = json.dumps({
-            "source_file": source.name + ("" if source.name.endswith(TRUNCATED_SUFFIX)
-                                          else TRUNCATED_SUFFIX),
+            "source_bag": str(bag_dir.resolve()), "source_file": source.name,
             "bytes_read": report.bytes_read, "file_size": report.file_size,
             "stopped_by": report.stopped_by, "messages_by_topic": report.messages_by_topic})
         for key, value in custom_data.items():
             writer.set_custom_data(key, str(value))
         writer.close()
-        if not source.name.endswith(TRUNCATED_SUFFIX):
-            source = source.replace(source.with_name(source.name + TRUNCATED_SUFFIX))
-        os.replace(new_bag / f"{new_bag.name}.mcap", bag_dir / f"{bag_dir.name}.mcap")
-        os.replace(new_bag / METADATA_FILENAME, bag_dir / METADATA_FILENAME)
+        os.replace(new_bag, output)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return report

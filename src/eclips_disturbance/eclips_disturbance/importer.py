@@ -8,6 +8,13 @@ set to zero outside the project's pupil mask, analysed by PCA, and written as
 a bag (`bags.write_opd_bag`) with its basis. NaNs outside the input pupil are
 set to 0; NaNs inside are refused. Any error leaves no bag behind.
 
+Without ``--mask`` the input pupil is every pixel finite and non-zero in at
+least one frame: a pixel that is NaN in some frames only is inside, and refused
+(it is never zeroed). Also refused, each with what was found: complex or
+non-numeric input; an rms OPD over the pupil outside
+[``MIN_RMS_OPD_M``, ``MAX_RMS_OPD_M``] in the stated units (a unit mistake);
+a series whose working arrays would not fit in ``memory_limit_bytes``.
+
 Example::
 
     python -m eclips_disturbance.importer lm_sample_b.fits bags/lm_b --rate-hz 400 --units m
@@ -15,6 +22,7 @@ Example::
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -28,6 +36,14 @@ from .pupil import DEFAULT_GRID_SIZE_PX, make_luvoir_a_pupil
 
 UNITS_TO_M = {"m": 1.0, "nm": 1e-9}
 DEFAULT_NUM_MODES = 100
+#: Highest rms OPD accepted [m]. The loop models a coronagraph telescope whose disturbances are
+#: pm to nm, and a Zernike WFS linear over a small fraction of a wave; 1 um rms (2 waves at
+#: 550 nm) is already no such regime. nm values read as metres give 1e-3 m or more (a 1 pm
+#: disturbance is 0.001 "m"), nine decades above the realistic: far past this bound.
+MAX_RMS_OPD_M = 1e-6
+#: Lowest rms OPD accepted [m]: metres read as nm give 1e-9 of the truth (10 pm becomes 1e-20 m),
+#: below anything a telescope or a sensor shows; 1 fm is 1000 times below the smallest (pm) level.
+MIN_RMS_OPD_M = 1e-15
 _FITS_SUFFIXES = (".fits", ".fit", ".fts", ".fits.gz")
 
 
@@ -46,22 +62,46 @@ class _PupilFrames:
         return frames
 
 
-def load_cube(path: str | Path, key: str | None = None) -> np.ndarray:
-    """Read a (T, N, N) cube from FITS (first HDU with data), .npy or .npz.
+def memory_limit_bytes() -> int:
+    """Memory the import may use: half of this machine's physical memory."""
+    return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") // 2
+
+
+def check_size(num_values: int, what: str) -> None:
+    """Refuse, before allocating, ``num_values`` float64 values above `memory_limit_bytes`.
 
     Raises
     ------
     ValueError
-        Unknown file type, missing or ambiguous .npz key.
+        With the size needed and the limit.
+    """
+    needed, limit = 8 * int(num_values), memory_limit_bytes()
+    if needed > limit:
+        raise ValueError(f"{what} needs {needed / 2**30:.1f} GiB, more than the limit of "
+                         f"{limit / 2**30:.1f} GiB (half of this machine's memory): import fewer "
+                         "frames at a time or choose a smaller --grid-size-px")
+
+
+def load_cube(path: str | Path, key: str | None = None) -> np.ndarray:
+    """Read a (T, N, N) cube from FITS (first HDU with data), .npy or .npz.
+
+    .npy files are memory-mapped; FITS data are read whole, after their size is
+    checked from the header (`check_size`).
+
+    Raises
+    ------
+    ValueError
+        Unknown file type, missing or ambiguous .npz key, FITS data too large.
     """
     path = Path(path)
     name = path.name.lower()
     if name.endswith(_FITS_SUFFIXES):
         with fits.open(path, memmap=False) as hdus:
-            data = next((hdu.data for hdu in hdus if hdu.data is not None), None)
-        if data is None:
-            raise ValueError(f"input {path} holds no FITS image data")
-        return np.asarray(data, dtype=np.float64)
+            hdu = next((h for h in hdus if h.header.get("NAXIS", 0) > 0), None)
+            if hdu is None:
+                raise ValueError(f"input {path} holds no FITS image data")
+            check_size(np.prod(hdu.shape, dtype=np.int64), f"input {path} ({' x '.join(map(str, hdu.shape))})")
+            return np.asarray(hdu.data, dtype=np.float64)
     if name.endswith(".npy"):
         return np.load(path, mmap_mode="r", allow_pickle=False)
     if name.endswith(".npz"):
@@ -87,8 +127,8 @@ def to_pupil_pixels(cube: np.ndarray, scale_to_m: float, input_mask: np.ndarray 
     scale_to_m : float
         Metres per input unit.
     input_mask : ndarray, shape (N, N), optional
-        Input pupil (non-zero = inside); default: pixels finite in every frame
-        and non-zero in at least one.
+        Input pupil (non-zero = inside); default: pixels finite and non-zero in
+        at least one frame.
     grid_size_px : int
         Pixels across the project grid.
 
@@ -97,7 +137,19 @@ def to_pupil_pixels(cube: np.ndarray, scale_to_m: float, input_mask: np.ndarray 
     pixels_m : ndarray, shape (T, P)
         OPD of the project pupil pixels [m].
     mask : ndarray of bool, shape (grid_size_px, grid_size_px)
+
+    Raises
+    ------
+    ValueError
+        Complex or non-numeric values, a cube that is not (T >= 2, N, N), too
+        large (`check_size`), NaN/inf inside the input pupil (frame and pixel
+        named), or an rms OPD outside [MIN_RMS_OPD_M, MAX_RMS_OPD_M].
     """
+    if np.iscomplexobj(cube):
+        raise ValueError(f"input holds complex values (dtype {cube.dtype}): an OPD is real; "
+                         "give its real part if that is what it is")
+    if not (np.issubdtype(cube.dtype, np.floating) or np.issubdtype(cube.dtype, np.integer)):
+        raise ValueError(f"input values are not numbers (dtype {cube.dtype})")
     if cube.ndim != 3:
         raise ValueError(f"input must be a (T, N, N) cube, got rank {cube.ndim} (shape {cube.shape})")
     num_frames, rows, cols = cube.shape
@@ -105,22 +157,21 @@ def to_pupil_pixels(cube: np.ndarray, scale_to_m: float, input_mask: np.ndarray 
         raise ValueError(f"input frames must be square, got {rows} x {cols}")
     if num_frames < 2:
         raise ValueError(f"input must hold at least 2 frames, got {num_frames}")
-    finite = np.isfinite(cube)
+    pupil = make_luvoir_a_pupil(grid_size_px)
+    mask = pupil.mask
+    # The pupil pixels, and the copy the PCA makes of them.
+    check_size(2 * num_frames * int(mask.sum()),
+               f"a series of {num_frames} frames on {int(mask.sum())} pupil pixels")
     if input_mask is None:
-        inside = finite.all(axis=0) & np.any(np.where(finite, cube, 0) != 0, axis=0)
+        inside = np.zeros((rows, cols), dtype=bool)
+        for frame in cube:
+            inside |= np.isfinite(frame) & (np.nan_to_num(frame) != 0)
     else:
         if input_mask.shape != (rows, cols):
             raise ValueError(f"mask shape {input_mask.shape} does not match frames {(rows, cols)}")
         inside = np.asarray(input_mask) > 0.5
-        bad = ~finite[:, inside]
-        if bad.any():
-            frame = int(np.nonzero(bad.any(axis=1))[0][0])
-            raise ValueError(f"input has {int(bad.sum())} NaN/inf values inside the pupil "
-                             f"(first in frame {frame})")
     if not inside.any():
         raise ValueError("input pupil is empty: no pixel is finite and non-zero")
-    pupil = make_luvoir_a_pupil(grid_size_px)
-    mask = pupil.mask
     pixels_m = np.empty((num_frames, int(mask.sum())))
     weight = inside.astype(np.float64)
     if rows != grid_size_px:
@@ -129,11 +180,23 @@ def to_pupil_pixels(cube: np.ndarray, scale_to_m: float, input_mask: np.ndarray 
         covered = resampled_weight[mask] > 1e-6
         if not covered.all():
             raise ValueError(f"input pupil misses {int((~covered).sum())} pixels of the project pupil")
+    sum_squares_m2 = 0.0
     for k in range(num_frames):
+        bad = inside & ~np.isfinite(cube[k])
+        if bad.any():
+            row, col = (int(i) for i in np.argwhere(bad)[0])
+            raise ValueError(f"input has {int(bad.sum())} NaN/inf values inside the pupil in frame {k} "
+                             f"(first at pixel row {row}, column {col}); NaNs are accepted only outside it")
         frame = np.where(inside, cube[k], 0.0) * scale_to_m
+        sum_squares_m2 += float(np.sum(frame[inside] ** 2))
         if rows != grid_size_px:
             frame = scipy.ndimage.zoom(frame, zoom, order=1) / np.maximum(resampled_weight, 1e-6)
         pixels_m[k] = frame[mask]
+    rms_m = np.sqrt(sum_squares_m2 / (num_frames * int(inside.sum())))
+    if not MIN_RMS_OPD_M <= rms_m <= MAX_RMS_OPD_M:
+        raise ValueError(f"input rms OPD over the pupil is {rms_m:.3g} m with the stated units, outside "
+                         f"[{MIN_RMS_OPD_M:g}, {MAX_RMS_OPD_M:g}] m that a coronagraph telescope's "
+                         "disturbance can have: check --units (nm values read as m, or m as nm)")
     return pixels_m, mask
 
 
