@@ -72,20 +72,40 @@ class PcaBasis:
         return max(0.0, 1.0 - float(self.variance_fraction.sum()))
 
     @cached_property
-    def _projector(self) -> np.ndarray:
-        # (n*n, K), zero off the mask: a projection is one matrix product on the
-        # flattened maps, without copying out the mask pixels (3x faster per frame).
-        weights = np.where(self.mask, self.modes_m, 0.0) / self.mask.sum()
-        return np.ascontiguousarray(weights.reshape(len(weights), -1).T)
+    def _pixels(self) -> np.ndarray:
+        """Flat (row-major) indices of the mask pixels."""
+        return np.flatnonzero(self.mask)
 
-    def project(self, opd_m: np.ndarray, remove_mean: bool = True) -> np.ndarray:
+    @cached_property
+    def _mean_pixels_m(self) -> np.ndarray:
+        return self.mean_opd_m.reshape(-1)[self._pixels]
+
+    @cached_property
+    def _projector(self) -> np.ndarray:
+        # (K, P) on the mask pixels only: the zeros off the mask are a third of a
+        # full-grid projector's bytes, and a projection streams the whole matrix
+        # (it is larger than the core's cache). Rows are modes, so the first
+        # num_modes of them are one contiguous block.
+        return self.modes_m.reshape(len(self.modes_m), -1)[:, self._pixels] / self.mask.sum()
+
+    def project(self, opd_m: np.ndarray, remove_mean: bool = True,
+                num_modes: int | None = None) -> np.ndarray:
         """Coefficients (..., K) of OPD maps (..., n, n) [m rms].
 
         ``remove_mean`` subtracts the series' temporal mean first (coefficients of
         the series itself); leave it False for differences such as a residual.
+        ``num_modes`` limits the result to the first modes (..., num_modes): the
+        leading coefficients of the full projection (to rounding), for the cost
+        of those modes only.
         """
-        maps = opd_m - self.mean_opd_m if remove_mean else np.asarray(opd_m)
-        return maps.reshape(*maps.shape[:-2], -1) @ self._projector
+        if num_modes is not None and not 0 < num_modes <= self.num_modes:
+            raise ValueError(f"num_modes must be in 1..{self.num_modes}, got {num_modes}")
+        maps = np.asarray(opd_m, dtype=float)
+        # np.take, not [..., pixels]: advanced indexing after an ellipsis is 10x slower.
+        pixels_m = np.take(maps.reshape(*maps.shape[:-2], -1), self._pixels, axis=-1)
+        if remove_mean:
+            pixels_m -= self._mean_pixels_m
+        return pixels_m @ self._projector[:num_modes].T
 
     def reconstruct(self, coefficients_m: np.ndarray) -> np.ndarray:
         """OPD maps (..., n, n) from coefficients (..., K), mean added back."""

@@ -141,8 +141,10 @@ class ModalDm:
         #: Surface commands per 1 m rms of each mode, (N*N, K).
         self.mode_to_actuator_m = np.column_stack([solve(rhs[:, k]) for k in range(len(modes_m))])
         #: OPD of each fitted mode, (K, n, n): the DM OPD of a modal command is sum c_i * this.
-        self.fitted_opd_m = REFLECTION_FACTOR * (dm.influence @ self.mode_to_actuator_m).T.reshape(
-            len(modes_m), n, n)
+        # C order: a command's OPD is then one pass over contiguous mode maps (the
+        # transposed product read them with a stride, at half the speed).
+        self.fitted_opd_m = np.ascontiguousarray(
+            REFLECTION_FACTOR * (dm.influence @ self.mode_to_actuator_m).T.reshape(len(modes_m), n, n))
         residual = (modes_m - self.fitted_opd_m).reshape(len(modes_m), -1)[:, mask]
         #: Fitting error, rms over the mask per 1 m rms of each mode (fraction).
         self.fitting_error_fraction = np.sqrt(np.mean(residual ** 2, axis=1))
@@ -159,7 +161,8 @@ class ModalDm:
     def opd_m(self, coefficients_m) -> np.ndarray:
         """DM OPD (n, n) of a modal command: sum c_i fitted_opd_i (no stroke clipping)."""
         c = self._check(coefficients_m)
-        return np.tensordot(c, self.fitted_opd_m, axes=1)
+        k, n, _ = self.fitted_opd_m.shape
+        return (c @ self.fitted_opd_m.reshape(k, n * n)).reshape(n, n)
 
     def fitting_error_m(self, amplitude_m) -> np.ndarray:
         """Fitting error rms [m] of each mode applied with ``amplitude_m`` rms (scalar or (K,))."""

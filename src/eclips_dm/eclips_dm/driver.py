@@ -38,7 +38,10 @@ class DmDriver:
     def opd_m(self, coefficients_m: np.ndarray) -> tuple[np.ndarray, int]:
         """DM OPD (n, n) of a modal command, and the number of actuators clipped."""
         actuators_m = self.modal_dm.actuators_m(coefficients_m)
-        clipped = int(np.count_nonzero(np.abs(actuators_m) > self.stroke_m))
-        if clipped:
+        # Two reductions settle the usual case (nothing clipped) without the
+        # temporaries of counting.
+        stroke_m = self.stroke_m
+        if actuators_m.max(initial=-np.inf) > stroke_m or actuators_m.min(initial=np.inf) < -stroke_m:
+            clipped = int(np.count_nonzero(np.abs(actuators_m) > stroke_m))
             return self.modal_dm.dm.opd_m(actuators_m), clipped
         return self.modal_dm.opd_m(coefficients_m), 0

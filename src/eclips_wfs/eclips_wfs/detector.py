@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from eclips_wfs.photometry import PhotonBudget
+from eclips_wfs.zwfs import FastZwfs
 
 SUPPORTED_PIXELS_ACROSS = (8, 16, 32, 64, 128)
 GAUSSIAN_PHOTON_THRESHOLD_E = 1e4
@@ -37,7 +38,10 @@ def bin_image(image, pixels_across: int) -> np.ndarray:
     if pixels_across < 1 or n % pixels_across:
         raise ValueError(f"pixels_across must divide the grid size {n}, got {pixels_across}")
     f = n // pixels_across
-    return img.reshape(*img.shape[:-2], pixels_across, f, pixels_across, f).mean(axis=(-3, -1))
+    # Rows of a block first (whole contiguous rows added), then the columns: numpy's
+    # reduction over both short block axes at once is ~8x slower at f = 2.
+    rows = img.reshape(*img.shape[:-2], pixels_across, f, n).sum(axis=-2)
+    return rows.reshape(*rows.shape[:-1], pixels_across, f).sum(axis=-1) / (f * f)
 
 
 class ZwfsDetector:
@@ -46,7 +50,8 @@ class ZwfsDetector:
     Parameters
     ----------
     model : FourierZwfs or FastZwfs
-        Anything with ``intensity(opd_m) -> (n, n)`` and ``wavelength_m``.
+        Anything with ``intensity(opd_m) -> (n, n)`` and ``wavelength_m``. A
+        `FastZwfs` is binned from its intensity change on the lit pixels only.
     pixels_across : int
         Camera pixels across the pupil grid (8, 16, 32, 64 or 128 for 128 px).
     budget : PhotonBudget, optional
@@ -68,6 +73,13 @@ class ZwfsDetector:
         self.budget = budget if budget is not None else PhotonBudget()
         self.read_noise_e = float(read_noise_e)
         self._reference = bin_image(model.intensity(np.zeros((n, n))), pixels_across)
+        self._photons_key = None
+        self._photons = 0.0
+        self._lit_camera_pixels = None
+        if isinstance(model, FastZwfs):
+            f = n // self.pixels_across
+            row, col = np.divmod(model.lit_pixels, n)
+            self._lit_camera_pixels = (row // f) * self.pixels_across + col // f
 
     @property
     def wavelength_m(self) -> float:
@@ -75,7 +87,14 @@ class ZwfsDetector:
 
     def normalized_image(self, opd_m) -> np.ndarray:
         """Noiseless binned intensity (N, N), 1 for a fully lit pixel without the dot."""
-        return bin_image(self.model.intensity(opd_m), self.pixels_across)
+        if self._lit_camera_pixels is None:
+            return bin_image(self.model.intensity(opd_m), self.pixels_across)
+        # The flat-wavefront image plus the binned change: the unlit pupil-grid
+        # pixels never change, and the change keeps its precision (see FastZwfs).
+        change = np.bincount(self._lit_camera_pixels, weights=self.model.lit_intensity_change(opd_m),
+                             minlength=self.pixels_across ** 2)
+        change *= 1.0 / (self.model.grid_size_px // self.pixels_across) ** 2
+        return self._reference + change.reshape(self.pixels_across, self.pixels_across)
 
     def reference_normalized(self) -> np.ndarray:
         """Noiseless binned intensity for a flat wavefront (N, N)."""
@@ -85,7 +104,13 @@ class ZwfsDetector:
         """Mean photons of a fully lit camera pixel in one exposure."""
         if not exposure_s > 0:
             raise ValueError(f"exposure_s must be > 0, got {exposure_s}")
-        return float(self.budget.photons_per_pixel(magnitude_v, exposure_s, self.pixels_across))
+        # The loop asks for the same star and exposure every frame: computed once.
+        key = (self.budget, magnitude_v, exposure_s)
+        if key != self._photons_key:
+            self._photons = float(self.budget.photons_per_pixel(magnitude_v, exposure_s,
+                                                                self.pixels_across))
+            self._photons_key = key
+        return self._photons
 
     def reference_image_e(self, magnitude_v: float, exposure_s: float) -> np.ndarray:
         """Noiseless reference image in electrons (N, N)."""
@@ -104,25 +129,40 @@ class ZwfsDetector:
         rng : numpy.random.Generator, optional
             Source of photon and read noise; None returns the noiseless mean.
         """
-        mean_e = self.normalized_image(residual_opd_m) * self.photons_per_pixel(
-            magnitude_v, exposure_s)
+        mean_e = self.normalized_image(residual_opd_m)
+        mean_e *= self.photons_per_pixel(magnitude_v, exposure_s)
         if rng is None:
             return mean_e
         return self.add_noise(mean_e, rng)
 
     def add_noise(self, mean_e, rng: np.random.Generator) -> np.ndarray:
-        """Poisson photon noise and Gaussian read noise on a mean image (any shape)."""
+        """Poisson photon noise and Gaussian read noise on a mean image (any shape).
+
+        The draws, and so the images, are those of the full-array formula
+        (one standard normal per pixel, then Poisson for the dim lit pixels in
+        order); only the arithmetic of the usual case (no bright pixel, every
+        pixel lit) skips its no-op terms.
+        """
         if not isinstance(rng, np.random.Generator):
             raise ValueError("rng must be a numpy.random.Generator")
         mean_e = np.asarray(mean_e, dtype=float)
-        if np.any(mean_e < 0):
+        if mean_e.size and mean_e.min() < 0:
             raise ValueError("mean_e must be >= 0")
         bright = mean_e >= GAUSSIAN_PHOTON_THRESHOLD_E
-        # One normal draw per pixel carries the read noise and, for a bright pixel,
-        # its photon noise too (the sum of two normal variables); dark pixels
-        # (outside the pupil) have no photon noise to draw.
-        sigma_e = np.sqrt(np.where(bright, mean_e, 0.0) + self.read_noise_e ** 2)
-        noisy = np.where(bright, mean_e, 0.0) + sigma_e * rng.standard_normal(mean_e.shape)
-        dim = (mean_e > 0) & ~bright
-        noisy[dim] += rng.poisson(mean_e[dim])
+        if bright.any():
+            # One normal draw per pixel carries the read noise and, for a bright pixel,
+            # its photon noise too (the sum of two normal variables).
+            photon_e = np.where(bright, mean_e, 0.0)
+            noisy = photon_e + np.sqrt(photon_e + self.read_noise_e ** 2) * rng.standard_normal(
+                mean_e.shape)
+            dim = (mean_e > 0) & ~bright
+        else:
+            noisy = rng.standard_normal(mean_e.shape)
+            noisy *= np.sqrt(self.read_noise_e ** 2)
+            dim = mean_e > 0
+        # Dark pixels have no photon noise to draw.
+        if dim.all():
+            noisy += rng.poisson(mean_e)
+        else:
+            noisy[dim] += rng.poisson(mean_e[dim])
         return noisy

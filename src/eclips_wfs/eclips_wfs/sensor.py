@@ -30,6 +30,7 @@ class DmHistory:
     def __init__(self, initial_opd_m: np.ndarray):
         self._times_s = [-math.inf]
         self._states = [np.asarray(initial_opd_m, dtype=float)]
+        self._scratch = np.empty_like(self._states[0])
 
     def add(self, applied_time_s: float, opd_m: np.ndarray) -> None:
         """Record that the DM took the shape ``opd_m`` at ``applied_time_s``.
@@ -52,11 +53,17 @@ class DmHistory:
         if not end_s > start_s:
             raise ValueError(f"window [{start_s}, {end_s}) is empty")
         times = self._times_s + [math.inf]
-        mean = np.zeros_like(self._states[0])
-        for i, state in enumerate(self._states):
-            held_s = min(times[i + 1], end_s) - max(times[i], start_s)
-            if held_s > 0:
-                mean += (held_s / (end_s - start_s)) * state
+        held = [(state, min(times[i + 1], end_s) - max(times[i], start_s))
+                for i, state in enumerate(self._states)]
+        weighted = [(state, held_s / (end_s - start_s)) for state, held_s in held if held_s > 0]
+        mean = np.zeros_like(self._states[0]) if not weighted else np.empty_like(self._states[0])
+        # The first weighted state starts the sum (what 0 + w s gives), the others go
+        # through one preallocated buffer instead of a new temporary each.
+        for j, (state, weight) in enumerate(weighted):
+            if j == 0:
+                np.multiply(state, weight, out=mean)
+            else:
+                mean += np.multiply(state, weight, out=self._scratch)
         return mean
 
     def discard_before(self, time_s: float) -> None:
@@ -112,7 +119,9 @@ class ExposureModel:
     def expose(self, frame_index: int, telescope_opd_m: np.ndarray,
                start_s: float, end_s: float) -> WfsFrameResult:
         """Image of frame ``frame_index`` whose mean telescope OPD over [start_s, end_s) is given."""
-        residual_opd_m = telescope_opd_m - self.dm.mean_opd_m(start_s, end_s)
+        # The mean is a fresh array of this frame: the residual takes its place.
+        residual_opd_m = self.dm.mean_opd_m(start_s, end_s)
+        np.subtract(telescope_opd_m, residual_opd_m, out=residual_opd_m)
         rng = np.random.default_rng([self.seed, frame_index])
         image_e = self.detector.image_e(residual_opd_m, self.magnitude_v, self.exposure_s, rng)
         return WfsFrameResult(image_e=image_e, residual_opd_m=residual_opd_m)

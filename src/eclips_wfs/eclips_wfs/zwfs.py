@@ -24,6 +24,8 @@ centre 545 nm by default, the monochromatic equivalent of the 20 % WFS band
 """
 from __future__ import annotations
 
+import math
+
 import hcipy
 import numpy as np
 
@@ -108,6 +110,15 @@ class FourierZwfs:
 class FastZwfs:
     """Per-pixel N'Diaye model of the ZWFS, with b precomputed.
 
+    The phase only acts where ``P b`` is non-zero (the lit pixels): elsewhere
+    the intensity is the flat-wavefront one, ``2 b^2 (1 - cos th)``, whatever
+    the OPD. The model is therefore evaluated as the flat-wavefront intensity
+    plus its change on the lit pixels,
+    ``dI = 2 P b [sin th sin phi + (1 - cos th)(1 - cos phi)]``, the same
+    formula rearranged so that the change is not the difference of two numbers
+    close to 1 (at the loop's 1e-5 rad phases it keeps its full float64
+    precision instead of ~1e-11 relative).
+
     Parameters
     ----------
     amplitude : ndarray (n, n)
@@ -116,6 +127,11 @@ class FastZwfs:
         b, the real amplitude diffracted by the dot.
     phase_step_rad : float
     wavelength_m : float
+
+    Notes
+    -----
+    The instance keeps scratch buffers for the per-frame evaluation: one
+    instance must not be used from two threads at once.
     """
 
     def __init__(self, amplitude, dot_amplitude, phase_step_rad: float = DEFAULT_PHASE_STEP_RAD,
@@ -132,11 +148,18 @@ class FastZwfs:
         self.phase_step_rad = float(phase_step_rad)
         self.wavelength_m = float(wavelength_m)
         one_minus_cos = 1 - np.cos(self.phase_step_rad)
-        # Precomputed terms: I = c0 + c_sin sin(phi) - c_cos cos(phi).
-        self._c0 = p ** 2 + 2 * b ** 2 * one_minus_cos
-        self._c_sin = 2 * p * b * np.sin(self.phase_step_rad)
-        self._c_cos = 2 * p * b * one_minus_cos
+        # I = c0 + c_sin sin(phi) - c_cos cos(phi) = I_flat + c_sin sin(phi) + c_cos (1 - cos(phi)).
+        c0 = p ** 2 + 2 * b ** 2 * one_minus_cos
+        c_sin = 2 * p * b * np.sin(self.phase_step_rad)
+        c_cos = 2 * p * b * one_minus_cos
+        self._flat_intensity = c0 - c_cos
+        self._lit = np.flatnonzero((c_sin != 0) | (c_cos != 0))
+        self._c_sin = c_sin
+        self._lit_c_sin = c_sin.ravel()[self._lit]
+        self._lit_c_cos = c_cos.ravel()[self._lit]
         self._k = 2 * np.pi / self.wavelength_m
+        self._phase = np.empty(self._lit.size)
+        self._scratch = np.empty(self._lit.size)
 
     @classmethod
     def from_fourier(cls, model: FourierZwfs) -> "FastZwfs":
@@ -148,14 +171,72 @@ class FastZwfs:
     def grid_size_px(self) -> int:
         return self.amplitude.shape[0]
 
+    @property
+    def lit_pixels(self) -> np.ndarray:
+        """Flat (row-major) indices of the pixels where the phase changes the intensity."""
+        return self._lit
+
+    def lit_intensity_change(self, opd_m) -> np.ndarray:
+        """Intensity minus the flat-wavefront one on the lit pixels, (len(lit_pixels),)."""
+        opd = _check_opd(opd_m, self.grid_size_px)
+        phase = np.take(opd.reshape(-1), self._lit, out=self._phase)
+        phase *= self._k
+        sine, versine = _sine_and_versine(phase, self._scratch)
+        sine *= self._lit_c_sin
+        versine *= self._lit_c_cos
+        sine += versine
+        return sine
+
     def intensity(self, opd_m) -> np.ndarray:
         """Normalized output intensity (n, n)."""
-        phase = self._k * _check_opd(opd_m, self.grid_size_px)
-        return self._c0 + self._c_sin * np.sin(phase) - self._c_cos * np.cos(phase)
+        out = self._flat_intensity.copy()
+        out.reshape(-1)[self._lit] += self.lit_intensity_change(opd_m)
+        return out
 
     def phase_gain(self) -> np.ndarray:
         """dI/dphi at phi = 0, 2 P b sin(theta), (n, n)."""
         return self._c_sin.copy()
+
+
+# Taylor series of sin(x) / x and (1 - cos x) / x^2 in x^2, and for each number
+# of terms N the largest |x| for which the first omitted term, x^2N / (2N+1)!,
+# is below half an ulp (2^-53) of the sum: there the series is sin and 1 - cos to
+# float64 rounding. Beyond the last bound (0.31 rad) np.sin is used: with more
+# terms the series would cost what np.sin and np.cos do.
+_SINC_COEFFICIENTS = tuple((-1) ** j / math.factorial(2 * j + 1) for j in range(6))
+_VERSINC_COEFFICIENTS = tuple((-1) ** j / math.factorial(2 * j + 2) for j in range(6))
+_SERIES_MAX_ABS_RAD = tuple((math.factorial(2 * n + 1) * 2.0 ** -53) ** (1 / (2 * n))
+                            for n in range(1, 7))
+
+
+def _sine_and_versine(phase: np.ndarray, scratch: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """sin(phase) and 1 - cos(phase) to float64 rounding.
+
+    ``phase`` and ``scratch`` (same shape) are overwritten and may be returned.
+    At the loop's residuals (|phase| < 9e-3 rad) two or three series terms do,
+    2.5 times faster than np.sin and np.cos (35 against 87 us on the 11 600 lit
+    pixels of 128 px); the versine is also free of the cancellation of ``1 - np.cos``.
+    """
+    max_abs_rad = max(float(phase.max(initial=0.0)), -float(phase.min(initial=0.0)))
+    num_terms = next((n for n, bound in enumerate(_SERIES_MAX_ABS_RAD, start=1)
+                      if max_abs_rad <= bound), None)
+    if num_terms is None:
+        np.sin(0.5 * phase, out=scratch)
+        scratch *= scratch
+        scratch *= 2.0
+        np.sin(phase, out=phase)
+        return phase, scratch
+    square = np.multiply(phase, phase, out=scratch)
+    sinc = np.full_like(phase, _SINC_COEFFICIENTS[num_terms - 1])
+    versinc = np.full_like(phase, _VERSINC_COEFFICIENTS[num_terms - 1])
+    for j in range(num_terms - 2, -1, -1):
+        sinc *= square
+        sinc += _SINC_COEFFICIENTS[j]
+        versinc *= square
+        versinc += _VERSINC_COEFFICIENTS[j]
+    sinc *= phase
+    versinc *= square
+    return sinc, versinc
 
 
 def make_zwfs_pair(pupil: Pupil | None = None, **kwargs) -> tuple[FourierZwfs, FastZwfs]:

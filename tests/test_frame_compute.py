@@ -1,0 +1,188 @@
+"""The optimised per-frame paths against the straightforward full-grid formulas."""
+import math
+
+import numpy as np
+import pytest
+
+from eclips_disturbance.pca import PcaBasis
+from eclips_disturbance.pupil import make_luvoir_a_pupil
+from eclips_disturbance.replay import TelescopeSource
+from eclips_dm.dm import DeformableMirror, ModalDm
+from eclips_dm.driver import DmDriver
+from eclips_wfs.detector import GAUSSIAN_PHOTON_THRESHOLD_E, ZwfsDetector, bin_image
+from eclips_wfs.sensor import DmHistory, ExposureModel
+from eclips_wfs.zwfs import _SERIES_MAX_ABS_RAD, FastZwfs, _sine_and_versine
+
+WAVELENGTH_M = 545e-9
+
+
+@pytest.fixture(scope="module")
+def fast():
+    # A synthetic b (the Fourier model is not what is tested): positive inside
+    # the pupil, a halo outside, as the dot's diffraction gives.
+    pupil = make_luvoir_a_pupil(64)
+    p = np.asarray(pupil.amplitude, dtype=float)
+    y, x = np.indices(p.shape) - 31.5
+    b = 0.45 * np.exp(-(x ** 2 + y ** 2) / 800.0)
+    return FastZwfs(p, b, wavelength_m=WAVELENGTH_M)
+
+
+def full_grid_intensity(model, opd_m):
+    """The N'Diaye formula as written, on every pixel."""
+    p, b, theta = model.amplitude, model.dot_amplitude, model.phase_step_rad
+    phase = 2 * np.pi * opd_m / model.wavelength_m
+    return (p ** 2 + 2 * b ** 2 * (1 - np.cos(theta)) + 2 * p * b * np.sin(theta) * np.sin(phase)
+            - 2 * p * b * (1 - np.cos(theta)) * np.cos(phase))
+
+
+def intensity_change(model, opd_m):
+    """I - I_flat without cancellation: 2 P b [sin th sin phi + (1 - cos th) 2 sin^2(phi / 2)]."""
+    p, b, theta = model.amplitude, model.dot_amplitude, model.phase_step_rad
+    phase = 2 * np.pi * opd_m / model.wavelength_m
+    return 2 * p * b * (np.sin(theta) * np.sin(phase) + (1 - np.cos(theta)) * 2 * np.sin(phase / 2) ** 2)
+
+
+@pytest.mark.parametrize("rms_m", [1e-15, 3e-12, 1e-10, 3e-9, 2e-8, 1e-7])
+def test_fast_zwfs_equals_full_grid_formula(fast, rms_m):
+    """From 1e-8 rad (one series term) to 1 rad (np.sin): I to float64 rounding,
+    I - I_flat to 1e-12 of itself, and the unlit pixels exactly the flat value."""
+    opd_m = rms_m * np.random.default_rng(0).standard_normal(fast.amplitude.shape)
+    got = fast.intensity(opd_m)
+    np.testing.assert_allclose(got, full_grid_intensity(fast, opd_m), rtol=0, atol=1e-15)
+    change = intensity_change(fast, opd_m)
+    lit = fast.lit_pixels
+    np.testing.assert_allclose(fast.lit_intensity_change(opd_m), change.ravel()[lit],
+                               rtol=0, atol=1e-12 * np.abs(change).max())
+    unlit = np.ones(got.size, bool)
+    unlit[lit] = False
+    np.testing.assert_array_equal(got.ravel()[unlit], full_grid_intensity(fast, opd_m).ravel()[unlit])
+    assert np.all(change.ravel()[unlit] == 0)
+
+
+def test_sine_and_versine_series_at_each_bound():
+    """At each series length's largest phase and just past it: sin and 1 - cos to 2 ulp."""
+    for bound in _SERIES_MAX_ABS_RAD + (1.0, 3.0):
+        phase = bound * np.linspace(-1, 1, 101)
+        sine, versine = _sine_and_versine(phase.copy(), np.empty_like(phase))
+        np.testing.assert_allclose(sine, np.sin(phase), rtol=4.5e-16, atol=0)
+        np.testing.assert_allclose(versine, 2 * np.sin(phase / 2) ** 2, rtol=4.5e-16, atol=0)
+
+
+def test_bin_image_equals_block_mean():
+    image = np.random.default_rng(1).random((3, 64, 64))
+    for pixels_across in (8, 32, 64):
+        f = 64 // pixels_across
+        ref = image.reshape(3, pixels_across, f, pixels_across, f).mean(axis=(-3, -1))
+        np.testing.assert_allclose(bin_image(image, pixels_across), ref, rtol=1e-15)
+
+
+def test_detector_bins_the_lit_change_as_the_full_image(fast):
+    opd_m = 5e-12 * np.random.default_rng(2).standard_normal(fast.amplitude.shape)
+    for pixels_across in (16, 32):
+        detector = ZwfsDetector(fast, pixels_across)
+        full = bin_image(full_grid_intensity(fast, opd_m), pixels_across)
+        np.testing.assert_allclose(detector.normalized_image(opd_m), full, rtol=0, atol=4e-16)
+        # The signal of the image is exact to the image's own rounding (~1e-16 of I ~ 1),
+        # 1e-11 of a 5 pm signal: the full-grid formula leaves it a few times that.
+        signal = detector.normalized_image(opd_m) - detector.reference_normalized()
+        ref_signal = bin_image(intensity_change(fast, opd_m), pixels_across)
+        np.testing.assert_allclose(signal, ref_signal, rtol=0, atol=2.3e-16)
+
+
+def reference_noise(mean_e, read_noise_e, rng):
+    """The full-array noise formula of the camera model."""
+    bright = mean_e >= GAUSSIAN_PHOTON_THRESHOLD_E
+    sigma_e = np.sqrt(np.where(bright, mean_e, 0.0) + read_noise_e ** 2)
+    noisy = np.where(bright, mean_e, 0.0) + sigma_e * rng.standard_normal(mean_e.shape)
+    dim = (mean_e > 0) & ~bright
+    noisy[dim] += rng.poisson(mean_e[dim])
+    return noisy
+
+
+@pytest.mark.parametrize("case", ["all dim", "bright and dark", "dark"])
+def test_noise_draws_are_the_formula_s(fast, case):
+    detector = ZwfsDetector(fast, 32, read_noise_e=1.7)
+    mean_e = np.random.default_rng(3).uniform(200, 900, (32, 32))
+    if case == "bright and dark":
+        mean_e[:4] = 2e5
+        mean_e[-3:, :5] = 0
+    elif case == "dark":
+        mean_e[:] = 0
+    got = detector.add_noise(mean_e, np.random.default_rng([7, 11]))
+    np.testing.assert_array_equal(got, reference_noise(mean_e, 1.7, np.random.default_rng([7, 11])))
+
+
+def test_exposure_noise_is_reproducible_per_frame(fast):
+    detector = ZwfsDetector(fast, 32)
+    model = ExposureModel(detector, 5.0, 1e-3, seed=4)
+    opd_m = 3e-12 * np.random.default_rng(4).standard_normal(fast.amplitude.shape)
+    first = model.expose(12, opd_m, 0.012, 0.013).image_e
+    model.expose(13, opd_m, 0.012, 0.013)
+    np.testing.assert_array_equal(model.expose(12, opd_m, 0.012, 0.013).image_e, first)
+    assert not np.array_equal(model.expose(13, opd_m, 0.012, 0.013).image_e, first)
+    mean_e = detector.normalized_image(opd_m) * detector.photons_per_pixel(5.0, 1e-3)
+    np.testing.assert_array_equal(first, reference_noise(mean_e, 1.0, np.random.default_rng([4, 12])))
+
+
+def test_dm_mean_and_residual_are_the_weighted_sum():
+    rng = np.random.default_rng(5)
+    states = [rng.standard_normal((16, 16)) for _ in range(3)]
+    history = DmHistory(np.zeros((16, 16)))
+    for t_s, state in zip((0.0, 1.25, 1.5), states):
+        history.add(t_s, state)
+    ref = np.zeros((16, 16))
+    for weight, state in ((0.25, states[0]), (0.25, states[1]), (0.5, states[2])):
+        ref += weight * state
+    np.testing.assert_array_equal(history.mean_opd_m(1.0, 2.0), ref)
+    np.testing.assert_array_equal(history.mean_opd_m(-2.0, -1.0), np.zeros((16, 16)))
+
+
+@pytest.fixture(scope="module")
+def basis():
+    mask = make_luvoir_a_pupil(32).mask
+    rng = np.random.default_rng(6)
+    modes = np.where(mask, rng.standard_normal((6,) + mask.shape), 0.0)
+    mean = np.where(mask, 1e-9 * rng.standard_normal(mask.shape), 0.0)
+    return PcaBasis(modes_m=modes, coefficients_m=1e-9 * rng.standard_normal((50, 6)),
+                    variance_fraction=np.full(6, 1 / 6), rate_hz=100.0, basis_id="t", pupil_id="t",
+                    mask=mask, mean_opd_m=mean, total_variance_m2=1e-18)
+
+
+def test_projection_on_mask_pixels_equals_full_grid(basis):
+    maps_m = 1e-11 * np.random.default_rng(7).standard_normal((2, 32, 32))
+    projector = np.where(basis.mask, basis.modes_m, 0.0).reshape(6, -1).T / basis.mask.sum()
+    for remove_mean in (False, True):
+        full = (maps_m - (basis.mean_opd_m if remove_mean else 0)).reshape(2, -1) @ projector
+        got = basis.project(maps_m, remove_mean=remove_mean)
+        np.testing.assert_allclose(got, full, rtol=0, atol=1e-13 * np.abs(full).max())
+        np.testing.assert_allclose(basis.project(maps_m, remove_mean, num_modes=3), got[:, :3],
+                                   rtol=0, atol=1e-13 * np.abs(full).max())
+    assert basis.project(maps_m[0]).shape == (6,)
+    with pytest.raises(ValueError, match="num_modes"):
+        basis.project(maps_m, num_modes=7)
+
+
+def test_replay_scatters_the_synthesis_into_the_static_map(basis):
+    mean_m = basis.mean_opd_m + 2e-9 * ~basis.mask   # a static map also off the mask
+    source = TelescopeSource(basis.coefficients_m, basis.modes_m, basis.mask, mean_m, 100.0, 100.0)
+    for k in (0, 17):
+        ref = mean_m.copy()
+        ref[basis.mask] += basis.modes_m[:, basis.mask].T @ basis.coefficients_m[k]
+        np.testing.assert_array_equal(source.opd_m(k), ref)
+
+
+def test_dm_opd_is_the_sum_of_fitted_modes(basis):
+    mirror = DeformableMirror(make_luvoir_a_pupil(32), 16, stroke_m=1e-6)
+    modal = ModalDm(mirror, basis.modes_m[:4])
+    driver = DmDriver(modal, 1.5, 1e-3)
+    command_m = 1e-9 * np.array([1.0, -2.0, 0.5, 3.0])
+    opd_m, clipped = driver.opd_m(command_m)
+    assert clipped == 0
+    np.testing.assert_allclose(opd_m, np.tensordot(command_m, modal.fitted_opd_m, axes=1),
+                               rtol=0, atol=1e-15 * np.abs(opd_m).max())
+    big_m = 1e3 * command_m
+    actuators_m = modal.actuators_m(big_m)
+    opd_m, clipped = driver.opd_m(big_m)
+    assert clipped == np.count_nonzero(np.abs(actuators_m) > 1e-6) > 0
+    np.testing.assert_array_equal(opd_m, mirror.opd_m(actuators_m))
+    assert math.isclose(driver.stroke_m, 1e-6)
