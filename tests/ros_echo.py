@@ -7,7 +7,7 @@ from rclpy.node import Node
 from eclips_common.qos import LOOP_QOS
 import eclips_msgs.msg as m
 
-TYPES = [m.OpdFrame, m.WfsFrame, m.ModalVector, m.DmCommand, m.DmSurface, m.LoopStatus, m.LoopEvent]
+TYPES = [m.OpdFrame, m.WfsFrame, m.ModalVector, m.DmCommand, m.DmSurface, m.DmState, m.LoopStatus, m.LoopEvent]
 
 
 def main():

@@ -28,8 +28,8 @@ from eclips_bringup.supervisor import Supervisor
 from eclips_common.isolation import allocate_domain_id, isolated_environment
 from eclips_common.msgconv import seconds_from_stamp, to_float64_field
 from eclips_common.params import ParameterError
-from eclips_common.qos import LOOP_QOS, STATUS_QOS, TOPIC_COMMAND, TOPIC_DM_SURFACE, TOPIC_RECONSTRUCTED, TOPIC_STATUS
-from eclips_msgs.msg import DmCommand, DmSurface, LoopStatus, ModalVector, WfsFrame
+from eclips_common.qos import LOOP_QOS, STATUS_QOS, TOPIC_COMMAND, TOPIC_DM_STATE, TOPIC_STATUS
+from eclips_msgs.msg import DmCommand, DmState, LoopStatus, WfsFrame
 from eclips_rtc.controllers import ArmaBank
 from eclips_rtc.rtc import ControllerSet
 from eclips_rtc.safety import (DIVERGENCE_WINDOW_FRAMES, SAFE_BLEED, SAFE_HOLD, DivergenceDetector, SafeCommand,
@@ -224,15 +224,14 @@ class Probe:
         self.node = Node("fault_probe", context=self.context)
         self.commands: list[Command] = []
         self.residuals: dict[int, np.ndarray] = {}
-        # command frame index, answered frame, max |OPD| [m], time received (monotonic) [s]
+        # DM states: command frame index, answered frame, max |modal command| [m], time received (monotonic) [s]
         self.surfaces: list[tuple[int, int, float, float]] = []
         self.rtc_status: list[LoopStatus] = []
         self.rtc_log: list[Log] = []
         self.node.create_subscription(DmCommand, TOPIC_COMMAND, self._on_command, LOOP_QOS)
-        self.node.create_subscription(ModalVector, TOPIC_RECONSTRUCTED, lambda m: self.residuals.__setitem__(
-            m.frame_index, np.array(m.coefficients_m)), LOOP_QOS)
-        self.node.create_subscription(DmSurface, TOPIC_DM_SURFACE, lambda m: self.surfaces.append(
-            (m.command_frame_index, m.answers_frame_index, float(np.max(np.abs(m.opd_m))), time.monotonic())), LOOP_QOS)
+        self.node.create_subscription(DmState, TOPIC_DM_STATE, lambda m: self.surfaces.append(
+            (m.command_frame_index, m.answers_frame_index, float(np.max(np.abs(m.modal_m))), time.monotonic())),
+            LOOP_QOS)
         self.node.create_subscription(LoopStatus, TOPIC_STATUS, lambda m: m.node_name == "rtc" and
                                       self.rtc_status.append(m), STATUS_QOS)
         # /rosout keeps its history for late readers: a restarted RTC may log before it is matched.
@@ -245,6 +244,9 @@ class Probe:
         self._thread.start()
 
     def _on_command(self, msg: DmCommand) -> None:
+        # The RTC's estimate of each frame travels with the command answering it.
+        if len(msg.estimate_m):
+            self.residuals[msg.answers_frame_index] = np.array(msg.estimate_m)
         self.commands.append(Command(seconds_from_stamp(msg.header.stamp), msg.frame_index,
                                      msg.answers_frame_index, msg.safe_state, np.array(msg.values_m)))
 
@@ -454,19 +456,21 @@ def test_runtime_divergence_opens_the_loop_flattens_the_dm_and_stops_commanding(
     print(status.message)
     assert "loop opened at frame" in status.message and "divergence_threshold_m" in status.message
     assert wait_for(lambda: any(log.level == Log.ERROR and "loop opened" in log.msg for log in probe.rtc_log))
-    # The DM was commanded flat once, by a safe-state command, its last: its surfaces stop there.
-    assert wait_for(lambda: time.monotonic() - probe.surfaces[-1][3] > 0.3)
-    before_flat, flat_surface = probe.surfaces[-2:]
-    assert flat_surface[2] == 0.0
-    assert before_flat[2] > 1e-9   # the loop had grown: nm of DM OPD (pm when closed)
-    flat = probe.commands[-1]
-    assert flat.frame_index == flat_surface[0] and flat.safe_state
-    np.testing.assert_array_equal(flat.values_m, 0.0)
-    # Open: the RTC still reads the WFS (its residuals go on) but commands nothing more.
-    residuals, commands, surfaces = len(probe.residuals), len(probe.commands), len(probe.surfaces)
-    time.sleep(1.0)
-    assert len(probe.residuals) > residuals + 50
-    assert (len(probe.commands), len(probe.surfaces)) == (commands, surfaces)
+    # From the opening on, every frame is answered by a flat safe-state command carrying the frame's
+    # estimate: the DM goes flat and stays flat, the record goes on.
+    start = loop.rtc_started_at[0]
+    assert wait_for(lambda: any(c.safe_state for c in probe.commands[start:]))
+    opened = next(i for i in range(start, len(probe.commands)) if probe.commands[i].safe_state)
+    assert wait_for(lambda: len(probe.commands) > opened + 50)
+    after = probe.commands[opened:]
+    assert all(c.safe_state and not np.any(c.values_m) for c in after)
+    assert [c.answers_frame_index for c in after[1:]] == list(range(after[1].answers_frame_index,
+                                                                     after[1].answers_frame_index + len(after) - 1))
+    assert all(c.answers_frame_index in probe.residuals for c in after)
+    before_flat = next(s for s in reversed(probe.surfaces) if s[0] == probe.commands[opened - 1].frame_index)
+    assert before_flat[2] > 1e-9   # the loop had grown: nm of DM command (pm when closed)
+    assert wait_for(lambda: any(s[0] == after[-1].frame_index for s in probe.surfaces))
+    assert all(s[2] == 0.0 for s in probe.surfaces if s[0] >= after[0].frame_index)
     assert probe.rtc_status[-1].state == "open_loop"
     assert supervisor.failed() == {}
 

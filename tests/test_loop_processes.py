@@ -5,14 +5,12 @@ import sys
 from pathlib import Path
 
 import pytest
-from rclpy.node import Node
 
 from eclips_bringup.composition import compose
 from eclips_bringup.prepare import RunSpec, prepare_run
 from eclips_bringup.supervisor import Supervisor
 from eclips_common.isolation import allocate_domain_id, node_pids
-from eclips_common.qos import LOOP_QOS, TOPIC_DM_SURFACE, TOPIC_OPD
-from eclips_msgs.msg import DmSurface, OpdFrame
+from loop_probe import LoopProbe, recorded
 
 N_FRAMES = 60
 SMALL = dict(rate_hz=100.0, grid_size_px=64, pixels_across=32, series_duration_s=4.0, record=False)
@@ -27,17 +25,13 @@ def small_run(tmp_path_factory):
 
 @pytest.mark.parametrize("timing", ["realtime", "lockstep"])
 def test_closed_loop_delivers_every_frame_in_order(ros_context, spin_until, small_run, timing):
-    probe = Node("probe", context=ros_context)
-    answered = []
-    probe.create_subscription(DmSurface, TOPIC_DM_SURFACE,
-                              lambda msg: answered.append(msg.answers_frame_index), LOOP_QOS)
-    # The probe also listens to the OPD so that the telescope waits for it too.
-    probe.create_subscription(OpdFrame, TOPIC_OPD, lambda msg: None, LOOP_QOS)
-    overrides = {name: {"timing": timing} for name in ("wfs", "rtc", "dm")}
-    overrides["telescope"] = {"timing": timing, "min_subscribers": 2}
-    nodes = compose(ros_context, str(small_run[1]), overrides)
-    assert spin_until([probe] + nodes, lambda: len(answered) >= N_FRAMES, timeout_s=60)
-    assert answered[:N_FRAMES] == list(range(N_FRAMES)), answered
+    probe = LoopProbe(ros_context)
+    nodes = compose(ros_context, str(small_run[1]),
+                    recorded({name: {"timing": timing} for name in ("telescope", "wfs", "rtc", "dm")}))
+    # The probe hears a command as the DM does: wait for the DM to have taken the last one too.
+    assert spin_until([probe] + nodes, lambda: len(probe.answered) >= N_FRAMES and
+                      all(node.frames_processed >= N_FRAMES for node in nodes), timeout_s=60)
+    assert probe.answered[:N_FRAMES] == list(range(N_FRAMES)), probe.answered
     for node in nodes:
         assert (node.frames_rejected, node.frames_lost) == (0, 0), node.get_name()
         assert node.frames_processed == N_FRAMES, node.get_name()
@@ -53,13 +47,15 @@ def test_out_of_range_parameter_is_refused_by_name():
     assert "magnitude_v" in result.stderr
 
 
+@pytest.mark.parametrize("deployment, processes", [("composed", ["dm+rtc+wfs+telescope"]),
+                                                  ("processes", ["dm", "rtc", "wfs", "telescope"])])
 @pytest.mark.parametrize("stop", ["finished", "sigint"])
-def test_loop_processes_start_and_stop_cleanly(small_run, stop):
+def test_loop_processes_start_and_stop_cleanly(small_run, stop, deployment, processes):
     root, _ = small_run
     domain_id = allocate_domain_id()
     args = [sys.executable, "-m", "eclips_bringup.loop", "--domain-id", str(domain_id),
-            "--run-dir", str(root / f"cli_{stop}"), "--bags-dir", str(root / "bags"),
-            "--cache-dir", str(root / "cache"), "--no-record",
+            "--run-dir", str(root / f"cli_{stop}_{deployment}"), "--bags-dir", str(root / "bags"),
+            "--cache-dir", str(root / "cache"), "--no-record", "--deployment", deployment,
             "--duration-s", "2" if stop == "finished" else "600"]
     for name, value in SMALL.items():
         if name != "record":
@@ -71,12 +67,15 @@ def test_loop_processes_start_and_stop_cleanly(small_run, stop):
             lines.append(line)
             if "all 4 nodes running" in line:
                 break
-        assert len(node_pids(domain_id)) == 4
+        pids = node_pids(domain_id)
+        assert sorted(pids) == ["dm", "rtc", "telescope", "wfs"]
+        assert len(set(pids.values())) == len(processes)
         process.send_signal(signal.SIGINT)
     output, _ = process.communicate(timeout=120)
     output = "".join(lines) + output
     assert process.returncode == 0, output
-    assert "'telescope': 0" in output
+    for name in processes:
+        assert f"'{name}': 0" in output
     assert node_pids(domain_id) == {}
     if stop == "finished":
         dm_line = next(line for line in output.splitlines() if line.startswith("dm "))

@@ -32,12 +32,16 @@ def sample(msg_type):
             values[name] = f"{name}-value"
         elif kind == "boolean":
             values[name] = True
+        elif kind == "sequence<string>":
+            values[name] = [f"{name}-{i}" for i in range(3)]
+        elif kind == "sequence<uint64>":
+            values[name] = [int(v) for v in rng.integers(1, 2**40, size=3)]
         else:
             raise AssertionError(f"untested field kind {kind} in {msg_type.__name__}")
     return msg_type(**values)
 
 
-TYPES = [m.OpdFrame, m.WfsFrame, m.ModalVector, m.DmCommand, m.DmSurface, m.LoopStatus, m.LoopEvent]
+TYPES = [m.OpdFrame, m.WfsFrame, m.ModalVector, m.DmCommand, m.DmSurface, m.DmState, m.LoopStatus, m.LoopEvent]
 
 
 @pytest.fixture
@@ -81,3 +85,53 @@ def test_array_fields_convert_through_bytes():
 def test_bad_arrays_are_refused_with_a_clear_message(bad, problem):
     with pytest.raises(ValueError, match=problem):
         from_float64_field(to_float64_field(bad), (2, 2), name="opd_m")
+
+
+# -- the hot path's own CDR (eclips_common.wire) --------------------------------
+def _values_equal(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(
+        np.array_equal(a[k], b[k]) if isinstance(a[k], np.ndarray) else a[k] == b[k] for k in a)
+
+
+@pytest.mark.parametrize("msg_type", [t for t in TYPES if t is not m.LoopStatus])
+def test_wire_codec_reads_what_rclpy_writes_and_writes_what_rclpy_reads(msg_type):
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from eclips_common.wire import WireCodec
+    codec = WireCodec(msg_type)
+    msg = sample(msg_type)
+    values = codec.decode(serialize_message(msg))
+    assert values["stamp_sec"] == 12 and values["frame_id"] == "pupil"
+    assert deserialize_message(codec.encode(values), msg_type) == msg
+    assert _values_equal(codec.decode(codec.encode(values)), values)
+    # Empty sequences (a WFS without basis, a DM state without clipping) and empty strings too.
+    for name, kind in msg_type.get_fields_and_field_types().items():
+        if kind == "sequence<double>":
+            setattr(msg, name, to_float64_field(np.zeros(0)))
+        elif kind == "string":
+            setattr(msg, name, "")
+    assert deserialize_message(codec.encode(codec.decode(serialize_message(msg))), msg_type) == msg
+
+
+def test_wire_codec_refuses_string_arrays_and_names_the_field():
+    from eclips_common.wire import WireCodec
+    with pytest.raises(TypeError, match="LoopStatus.input_topics"):
+        WireCodec(m.LoopStatus)
+
+
+def test_wire_arrays_are_views_of_the_received_bytes_and_fields_are_checked():
+    from eclips_common.wire import WireCodec
+    codec = WireCodec(m.WfsFrame)
+    image = np.arange(16.0)
+    data = codec.encode({"frame_index": 7, "image_e": image.reshape(4, 4), "basis_id": "b"})
+    values = codec.decode(data)
+    np.testing.assert_array_equal(values["image_e"], image)
+    assert not values["image_e"].flags.writeable and values["true_residual_m"].size == 0
+    with pytest.raises(ValueError, match="no field"):
+        codec.encode({"frame_idx": 7})
+    with pytest.raises(ValueError, match="frame_index"):
+        codec.encode({"frame_index": -1})
+    with pytest.raises(ValueError, match="runs past the message end|truncated"):
+        codec.decode(data[:-9])
+    with pytest.raises(ValueError, match="not little-endian CDR"):
+        codec.decode(b"\x00\x00" + data[2:])

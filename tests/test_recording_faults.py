@@ -1,6 +1,7 @@
 """Faults and the record: gaps and silent nodes become events in the bag, a full disk stops
 only the recording, and the analysis reads a run with holes as it is."""
 import json
+from pathlib import Path
 import os
 import resource
 import signal
@@ -27,12 +28,14 @@ from eclips_bringup.prepare import RunSpec, prepare_run
 from eclips_bringup.supervisor import Supervisor
 from eclips_common.isolation import allocate_domain_id, isolated_environment
 from eclips_common.msgconv import to_float64_field
-from eclips_common.qos import (LOOP_QOS, STATUS_QOS, TOPIC_EVENTS, TOPIC_STATUS, TOPIC_TRUE_DISTURBANCE,
-                               TOPIC_TRUE_RESIDUAL, TOPIC_WFS_IMAGE)
+from eclips_common.qos import LOOP_QOS, STATUS_QOS, TOPIC_COMMAND, TOPIC_EVENTS, TOPIC_STATUS, VECTOR_QOS
 import eclips_msgs.msg as m
 
 S_NS = 10**9
 MODAL = "eclips_msgs/msg/ModalVector"
+#: Where the loop published its ground truth before the truth travelled with the commands: bags of
+#: that layout are still analysed.
+TOPIC_TRUE_RESIDUAL = "/wfs/true_residual"
 EVENT = "eclips_msgs/msg/LoopEvent"
 
 
@@ -177,7 +180,7 @@ def test_a_full_disk_stops_the_recording_not_the_recorder(ros_context, tmp_path)
     bag = tmp_path / "full"
     try:
         node = Node("filler", context=ros_context)
-        pub = node.create_publisher(m.ModalVector, TOPIC_TRUE_RESIDUAL, LOOP_QOS)
+        pub = node.create_publisher(m.DmCommand, TOPIC_COMMAND, VECTOR_QOS)
         events, statuses = [], {}
         node.create_subscription(m.LoopEvent, TOPIC_EVENTS, events.append, LOOP_QOS)
         node.create_subscription(m.LoopStatus, TOPIC_STATUS, lambda s: statuses.__setitem__(s.node_name, s),
@@ -199,7 +202,7 @@ def test_a_full_disk_stops_the_recording_not_the_recorder(ros_context, tmp_path)
         # 8 kB of noise a message (zstd cannot shrink it): the limit is reached after ~180.
         values = np.random.default_rng(0).normal(size=(NUM_FILLERS, 1000))
         for k, row in enumerate(values):
-            pub.publish(m.ModalVector(frame_index=k, coefficients_m=to_float64_field(row)))
+            pub.publish(m.DmCommand(answers_frame_index=k, frame_index=k, values_m=to_float64_field(row)))
             time.sleep(0.004)
         spin(2.0)      # two statuses, the events
         assert process.poll() is None, "the recorder died of the full disk"
@@ -218,15 +221,15 @@ def test_a_full_disk_stops_the_recording_not_the_recorder(ros_context, tmp_path)
     assert not (bag / "metadata.yaml").exists()
     info = json.loads((bag / RUN_INFO_FILENAME).read_text())
     assert "File too large" in info["write_error"] and not info["finalized"]
-    counters = json.loads(info["custom_data"]["eclips.recorder_counters"])[TOPIC_TRUE_RESIDUAL]
+    counters = json.loads(info["custom_data"]["eclips.recorder_counters"])[TOPIC_COMMAND]
     assert counters["written"] + counters["failed"] == counters["received"] > NUM_FILLERS - 50
     report = recover_bag(bag)
-    with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
-        conns = [c for c in reader.connections if c.topic == TOPIC_TRUE_RESIDUAL]
+    with AnyReader([Path(report.path)], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        conns = [c for c in reader.connections if c.topic == TOPIC_COMMAND]
         frames = [reader.deserialize(raw, c.msgtype).frame_index for c, _, raw in reader.messages(conns)]
     # What reached the disk before the limit reads back, from the first frame on, in order.
     assert frames[0] == 0 and frames == sorted(set(frames))
-    assert 20 <= len(frames) == report.messages_by_topic[TOPIC_TRUE_RESIDUAL] <= counters["written"]
+    assert 20 <= len(frames) == report.messages_by_topic[TOPIC_COMMAND] <= counters["written"]
 
 
 # -- a real loop with a fault -------------------------------------------------
@@ -265,7 +268,7 @@ def test_a_killed_wfs_reads_back_as_a_gap_in_the_record(prepared_run):
         supervisor.processes["wfs"].wait(10)
         wait_for(lambda: seen(EventKind.NODE_SILENT, "wfs"), 20, "the recorder to find the WFS silent")
         supervisor.start_node(wfs)
-        wait_for(lambda: seen(EventKind.NODE_BACK, "wfs") and seen(EventKind.FRAME_GAP, topic=TOPIC_TRUE_RESIDUAL),
+        wait_for(lambda: seen(EventKind.NODE_BACK, "wfs") and seen(EventKind.FRAME_GAP, topic=TOPIC_COMMAND),
                  60, "the WFS back, and its frames", alive=supervisor.failed)
         time.sleep(2.0)            # frames after the gap, for the analysis
         assert supervisor.processes["recorder"].poll() is None, "the recorder died with the WFS"
@@ -281,8 +284,9 @@ def test_a_killed_wfs_reads_back_as_a_gap_in_the_record(prepared_run):
     assert [e.node_name for e in silent] == ["wfs"], events
     assert [e.node_name for e in back] == ["wfs"] and "restarted" in back[0].message
     gaps = {e.topic: e for e in events if e.kind == EventKind.FRAME_GAP and e.missing_frames > 100}
-    assert {TOPIC_TRUE_RESIDUAL, TOPIC_TRUE_DISTURBANCE, TOPIC_WFS_IMAGE} <= set(gaps), events
-    gap = gaps[TOPIC_TRUE_RESIDUAL]
+    # The commands are the record of every frame: they answer no frame while the WFS is dead.
+    assert TOPIC_COMMAND in gaps, events
+    gap = gaps[TOPIC_COMMAND]
     assert gap.span_start_ns < silent[0].stamp_ns < back[0].stamp_ns <= gap.span_end_ns + 2 * S_NS
 
     out = root / "analysis"
@@ -291,7 +295,7 @@ def test_a_killed_wfs_reads_back_as_a_gap_in_the_record(prepared_run):
     spans = [(s["first_frame"], s["last_frame"]) for s in run["series"]["residual"]["missing_spans"]]
     assert (gap.first_missing_frame, gap.last_missing_frame) in spans
     listed = {(e["kind"], e["node_name"] or e["topic"]) for e in run["events"]}
-    assert {("NODE_SILENT", "wfs"), ("NODE_BACK", "wfs"), ("FRAME_GAP", TOPIC_TRUE_RESIDUAL)} <= listed
+    assert {("NODE_SILENT", "wfs"), ("NODE_BACK", "wfs"), ("FRAME_GAP", TOPIC_COMMAND)} <= listed
     report = (out / "report.md").read_text()
     assert "| NODE_SILENT | wfs |" in report and f"{gap.first_missing_frame}..{gap.last_missing_frame}" in report
 
@@ -330,38 +334,48 @@ def fake_nodes(tmp_path, monkeypatch):
     """run_loop on stand-in node processes (no ROS, starting in milliseconds); returns its start log."""
     import sys
 
-    from eclips_bringup import supervisor
+    from eclips_bringup import nodes
     fake = tmp_path / "fake_node"
     fake.write_text(FAKE_NODE.format(python=sys.executable))
     fake.chmod(0o755)
-    monkeypatch.setattr(supervisor, "executable_path", lambda package, executable: str(fake))
+    monkeypatch.setattr(nodes, "executable_path", lambda package, executable: str(fake))
     monkeypatch.setenv("FAKE_LOG", str(tmp_path / "starts.log"))
     params = tmp_path / "params.yaml"
-    params.write_text(yaml.safe_dump({"telescope": {"ros__parameters": {"min_subscribers": 2}}}))
+    params.write_text(yaml.safe_dump({"/**": {"ros__parameters": {"recorded": True}},
+                                      "eclips_loop": {"ros__parameters": {"deployment": "processes"}}}))
     return params, tmp_path / "starts.log"
 
 
-def test_run_loop_runs_on_without_the_recorder(fake_nodes, monkeypatch, capfd):
+def test_run_loop_runs_on_without_a_recorder_that_fails_during_the_run(fake_nodes, monkeypatch, capfd):
     params, starts = fake_nodes
-    monkeypatch.setenv("FAKE_EXITS", "recorder=2")
+    monkeypatch.setenv("FAKE_EXITS", "recorder=1")
     started_s = time.monotonic()
-    status = run_loop(str(params), wall_time_s=4.0, domain_id=allocate_domain_id(), nodes=RECORDED_LOOP)
+    status = run_loop(str(params), wall_time_s=4.0, domain_id=allocate_domain_id())
     output = "".join(capfd.readouterr())
     assert status == 1 and time.monotonic() - started_s > 4.0, output
-    assert "WARNING: recorder exited with status 2 during the run; the loop runs on" in output
-    assert "the loop ran without ['recorder'] (exit statuses {'recorder': 2})" in output
-    # The telescope, which would wait for the recorder's subscription, starts again without it.
-    telescope = [line.split()[2] for line in starts.read_text().splitlines() if line.split()[1] == "telescope"]
-    assert telescope[0] == str(params) and telescope[1].endswith("params.without_recorder.yaml")
-    assert yaml.safe_load(open(telescope[1]))["telescope"]["ros__parameters"]["min_subscribers"] == 1
+    assert "WARNING: recorder exited with status 1 during the run; the loop runs on" in output
+    assert "the loop ran without ['recorder'] (exit statuses {'recorder': 1})" in output
+    # The file's deployment, with the recorder because the run is recorded.
+    started = [line.split()[1] for line in starts.read_text().splitlines()]
+    assert sorted(started) == ["dm", "recorder", "rtc", "telescope", "wfs"]
+
+
+def test_a_recorder_that_refuses_its_parameters_stops_the_run_before_its_first_frame(fake_nodes, monkeypatch,
+                                                                                      capfd):
+    params, _ = fake_nodes
+    monkeypatch.setenv("FAKE_EXITS", "recorder=2")
+    started_s = time.monotonic()
+    status = run_loop(str(params), wall_time_s=60.0, domain_id=allocate_domain_id())
+    output = "".join(capfd.readouterr())
+    assert status == 2 and time.monotonic() - started_s < 30.0, output
+    assert "the recorder refused its parameters" in output and "before its first frame" in output
 
 
 def test_run_loop_ends_when_a_loop_node_exits(fake_nodes, monkeypatch, capfd):
     params, _ = fake_nodes
-    monkeypatch.setenv("FAKE_EXITS", "recorder=2 wfs=1")
+    monkeypatch.setenv("FAKE_EXITS", "recorder=1 wfs=1")
     started_s = time.monotonic()
-    status = run_loop(str(params), wall_time_s=60.0, domain_id=allocate_domain_id(),
-                      nodes=RECORDED_LOOP)
+    status = run_loop(str(params), wall_time_s=60.0, domain_id=allocate_domain_id())
     output = "".join(capfd.readouterr())
     assert status == 1 and time.monotonic() - started_s < 30.0, output
     assert "node(s) exited during the run: {'wfs': 1}" in output

@@ -1,4 +1,4 @@
-"""Recorder: every small message recorded, large ones decimated, a bag rosbag2 tools can read."""
+"""Recorder: every message of the run's topics recorded (full frames come decimated), a bag rosbag2 tools can read."""
 import json
 import math
 
@@ -17,29 +17,27 @@ from eclips_analysis.recording import (KEY_CONFIG_YAML, KEY_COUNTERS, KEY_SEEDS,
                                        frame_counter,
                                        TopicSpec, WriteResult, qos_from_profile)
 from eclips_common.msgconv import to_float64_field
-from eclips_common.qos import (LOOP_QOS, LOOP_TOPICS, TOPIC_COMMAND, TOPIC_DM_SURFACE, TOPIC_OPD,
-                               TOPIC_RECONSTRUCTED, TOPIC_STATUS, TOPIC_TRUE_DISTURBANCE,
-                               TOPIC_TRUE_RESIDUAL, TOPIC_WFS_IMAGE)
+from eclips_common.qos import (LOOP_QOS, RECORD_QOS, RECORDED_TOPICS, TOPIC_COMMAND, TOPIC_RECORD_DM_SURFACE,
+                               TOPIC_RECORD_OPD, TOPIC_RECORD_WFS_IMAGE, TOPIC_STATUS, VECTOR_QOS)
 from eclips_msgs.msg import DmCommand, DmSurface, ModalVector, OpdFrame, WfsFrame
 
 RATE_HZ = 250.0
 NUM_TICKS = 500          # 2 s at 250 Hz
 DECIMATION = 7
 GRID_PX = 32
-SMALL = (TOPIC_TRUE_RESIDUAL, TOPIC_TRUE_DISTURBANCE, TOPIC_RECONSTRUCTED, TOPIC_COMMAND)
-LARGE = (TOPIC_OPD, TOPIC_WFS_IMAGE, TOPIC_DM_SURFACE)
+SMALL = (TOPIC_COMMAND,)
+LARGE = (TOPIC_RECORD_OPD, TOPIC_RECORD_WFS_IMAGE, TOPIC_RECORD_DM_SURFACE)
 CONFIG_YAML = "telescope:\n  ros__parameters:\n    seed: 2021\nwfs:\n  ros__parameters:\n    seed: 1\n"
 
 
 class FakeLoop(Node):
-    """Publishes one message on every loop topic per tick, with a frame counter."""
+    """Publishes a command per tick, and a full frame on each /record topic one tick in DECIMATION."""
 
     def __init__(self, context):
         super().__init__("fake_loop", context=context)
-        self.pubs = {topic: self.create_publisher(cls, topic, LOOP_QOS) for topic, cls in (
-            (TOPIC_TRUE_RESIDUAL, ModalVector), (TOPIC_TRUE_DISTURBANCE, ModalVector),
-            (TOPIC_RECONSTRUCTED, ModalVector), (TOPIC_COMMAND, DmCommand),
-            (TOPIC_OPD, OpdFrame), (TOPIC_WFS_IMAGE, WfsFrame), (TOPIC_DM_SURFACE, DmSurface))}
+        self.pubs = {TOPIC_COMMAND: self.create_publisher(DmCommand, TOPIC_COMMAND, VECTOR_QOS)}
+        self.pubs.update((topic, self.create_publisher(cls, topic, RECORD_QOS)) for topic, cls in (
+            (TOPIC_RECORD_OPD, OpdFrame), (TOPIC_RECORD_WFS_IMAGE, WfsFrame), (TOPIC_RECORD_DM_SURFACE, DmSurface)))
         self.frame = np.random.default_rng(0).normal(size=(GRID_PX, GRID_PX)) * 1e-9
         self.k = 0
         self.timer = None
@@ -56,15 +54,15 @@ class FakeLoop(Node):
             return
         k = self.k
         coefficients = to_float64_field(np.full(3, k * 1e-12))
-        for topic in SMALL[:3]:
-            self.pubs[topic].publish(ModalVector(frame_index=k, basis_id="b", coefficients_m=coefficients))
-        self.pubs[TOPIC_COMMAND].publish(DmCommand(frame_index=k, answers_frame_index=k,
-                                                   values_m=coefficients))
-        image = to_float64_field(self.frame)
-        self.pubs[TOPIC_OPD].publish(OpdFrame(frame_index=k, grid_size_px=GRID_PX, opd_m=image))
-        self.pubs[TOPIC_WFS_IMAGE].publish(WfsFrame(frame_index=k, grid_size_px=GRID_PX, image_e=image))
-        self.pubs[TOPIC_DM_SURFACE].publish(DmSurface(answers_frame_index=k, grid_size_px=GRID_PX,
-                                                      opd_m=image))
+        self.pubs[TOPIC_COMMAND].publish(DmCommand(frame_index=k, answers_frame_index=k, values_m=coefficients,
+                                                   estimate_m=coefficients, true_residual_m=coefficients,
+                                                   true_disturbance_m=coefficients))
+        if k % DECIMATION == 0:
+            image = to_float64_field(self.frame)
+            self.pubs[TOPIC_RECORD_OPD].publish(OpdFrame(frame_index=k, grid_size_px=GRID_PX, opd_m=image))
+            self.pubs[TOPIC_RECORD_WFS_IMAGE].publish(WfsFrame(frame_index=k, grid_size_px=GRID_PX, image_e=image))
+            self.pubs[TOPIC_RECORD_DM_SURFACE].publish(DmSurface(command_frame_index=k, answers_frame_index=k,
+                                                                 grid_size_px=GRID_PX, opd_m=image))
         self.k += 1
 
 
@@ -72,51 +70,42 @@ class FakeLoop(Node):
 def recorded_bag(ros_context, spin_until, tmp_path):
     config = tmp_path / "loop.yaml"
     config.write_text(CONFIG_YAML)
-    params = {"output_dir": str(tmp_path / "runs"), "run_name": "run1", "config_file": str(config),
-              "large_topic_decimation": DECIMATION}
+    params = {"output_dir": str(tmp_path / "runs"), "run_name": "run1", "config_file": str(config)}
     recorder = RecorderNode(context=ros_context,
                             parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
     loop = FakeLoop(ros_context)
     assert spin_until([recorder, loop], loop.connected, timeout_s=10)
     loop.start()
     counters = recorder.recorder.counters
-    assert spin_until([recorder, loop], lambda: all(counters[t].received == NUM_TICKS for t in SMALL),
-                      timeout_s=20), {t: counters[t].received for t in SMALL}
-    # Large topics are read best effort (recorder_node.subscription_qos): no count to wait for.
-    spin_until([recorder, loop], lambda: False, timeout_s=0.3)
+    expected = {t: NUM_TICKS if t in SMALL else math.ceil(NUM_TICKS / DECIMATION) for t in SMALL + LARGE}
+    # Lockstep (the recorder's default timing): every topic is read reliably, full frames too.
+    assert spin_until([recorder, loop], lambda: all(counters[t].received == n for t, n in expected.items()),
+                      timeout_s=20), {t: counters[t].received for t in expected}
     status = recorder.status()
     recorder.destroy_node()
     return tmp_path / "runs" / "run1", status
 
 
-def recorder_lost(path, topic) -> int:
-    """Frames of ``topic`` the recorder saw missing (best-effort large topics may lose some)."""
-    info = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
-    return json.loads(info["custom_data"][KEY_COUNTERS])[topic]["lost"]
-
-
-def test_every_small_message_is_recorded_and_large_ones_decimated(recorded_bag):
+def test_every_message_is_recorded(recorded_bag):
     path, status = recorded_bag
     assert status.frames_rejected == 0
-    assert status.frames_processed >= NUM_TICKS * 7
     expected_large = math.ceil(NUM_TICKS / DECIMATION)
+    assert status.frames_processed >= NUM_TICKS + 3 * expected_large
     with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
         counts = {c.topic: c.msgcount for c in reader.connections}
-        assert set(counts) == set(LOOP_TOPICS)
-        assert all(counts[t] == NUM_TICKS for t in SMALL)
-        assert all(counts[t] == expected_large for t in LARGE if not recorder_lost(path, t))
+        assert set(counts) == set(RECORDED_TOPICS)
+        assert counts[TOPIC_COMMAND] == NUM_TICKS
+        assert all(counts[t] == expected_large for t in LARGE)
         assert counts[TOPIC_STATUS] >= 1
-        frames = {t: [] for t in SMALL[:3] + (TOPIC_OPD,)}
+        frames = {t: [] for t in (TOPIC_COMMAND, TOPIC_RECORD_OPD)}
         conns = [c for c in reader.connections if c.topic in frames]
         for connection, _, raw in reader.messages(connections=conns):
             msg = reader.deserialize(raw, connection.msgtype)
             frames[connection.topic].append(msg.frame_index)
-            if connection.topic == TOPIC_OPD and msg.frame_index == 0:
+            if connection.topic == TOPIC_RECORD_OPD and msg.frame_index == 0:
                 assert msg.opd_m.shape == (GRID_PX ** 2,)
-        for topic in SMALL[:3]:
-            assert sorted(frames[topic]) == list(range(NUM_TICKS))
-        if not recorder_lost(path, TOPIC_OPD):
-            assert sorted(frames[TOPIC_OPD]) == list(range(0, NUM_TICKS, DECIMATION))
+        assert sorted(frames[TOPIC_COMMAND]) == list(range(NUM_TICKS))
+        assert sorted(frames[TOPIC_RECORD_OPD]) == list(range(0, NUM_TICKS, DECIMATION))
 
 
 def test_bag_reads_back_with_the_mcap_library(recorded_bag):
@@ -127,12 +116,12 @@ def test_bag_reads_back_with_the_mcap_library(recorded_bag):
         assert reader.get_header().profile == "ros2"
         by_topic = {ch.topic: summary.statistics.channel_message_counts[cid]
                     for cid, ch in summary.channels.items()}
-        assert by_topic[TOPIC_TRUE_RESIDUAL] == NUM_TICKS
+        assert by_topic[TOPIC_COMMAND] == NUM_TICKS
         assert all(ch.message_encoding == "cdr" and "offered_qos_profiles" in ch.metadata
                    for ch in summary.channels.values())
         assert all(chunk.compression == "zstd" for chunk in summary.chunk_indexes)
         indices = [decoded.frame_index for _, _, _, decoded in
-                   reader.iter_decoded_messages(topics=[TOPIC_RECONSTRUCTED])]
+                   reader.iter_decoded_messages(topics=[TOPIC_COMMAND])]
         assert indices == list(range(NUM_TICKS))
 
 
@@ -142,11 +131,11 @@ def test_metadata_carries_what_ros2_bag_info_reads(recorded_bag):
     assert info["version"] == 9 and info["storage_identifier"] == "mcap"
     assert info["relative_file_paths"] == ["run1.mcap"]
     topics = {t["topic_metadata"]["name"]: t for t in info["topics_with_message_count"]}
-    assert topics[TOPIC_TRUE_RESIDUAL]["message_count"] == NUM_TICKS
-    assert topics[TOPIC_TRUE_RESIDUAL]["topic_metadata"]["type"] == "eclips_msgs/msg/ModalVector"
-    assert topics[TOPIC_TRUE_RESIDUAL]["topic_metadata"]["type_description_hash"].startswith("RIHS01_")
-    qos = topics[TOPIC_OPD]["topic_metadata"]["offered_qos_profiles"][0]
-    assert qos["reliability"] == "reliable" and qos["depth"] == LOOP_QOS.depth
+    assert topics[TOPIC_COMMAND]["message_count"] == NUM_TICKS
+    assert topics[TOPIC_COMMAND]["topic_metadata"]["type"] == "eclips_msgs/msg/DmCommand"
+    assert topics[TOPIC_COMMAND]["topic_metadata"]["type_description_hash"].startswith("RIHS01_")
+    qos = topics[TOPIC_RECORD_OPD]["topic_metadata"]["offered_qos_profiles"][0]
+    assert qos["reliability"] == "reliable" and qos["depth"] == RECORD_QOS.depth
     assert topics[TOPIC_STATUS]["topic_metadata"]["offered_qos_profiles"][0]["reliability"] == "reliable"  # telemetry carries the final counters reliably
     assert info["message_count"] == sum(t["message_count"] for t in topics.values())
     # Receive times of a 2 s run at 250 Hz.
@@ -155,11 +144,11 @@ def test_metadata_carries_what_ros2_bag_info_reads(recorded_bag):
     assert custom[KEY_CONFIG_YAML] == CONFIG_YAML
     assert json.loads(custom[KEY_SEEDS]) == {"telescope": 2021, "wfs": 1}
     counters = json.loads(custom[KEY_COUNTERS])
-    assert counters[TOPIC_TRUE_RESIDUAL] == {"received": NUM_TICKS, "written": NUM_TICKS, "lost": 0,
-                                             "last_frame": NUM_TICKS - 1, "decimated": 0, "failed": 0}
-    opd = counters[TOPIC_OPD]
-    assert opd["written"] == math.ceil(opd["received"] / DECIMATION)
-    assert opd["received"] + opd["lost"] <= NUM_TICKS and opd["written"] + opd["decimated"] == opd["received"]
+    assert counters[TOPIC_COMMAND] == {"received": NUM_TICKS, "written": NUM_TICKS, "lost": 0,
+                                       "last_frame": NUM_TICKS - 1, "decimated": 0, "failed": 0}
+    # Full frames come one in N: their counters jump by N, which is no loss.
+    opd = counters[TOPIC_RECORD_OPD]
+    assert (opd["written"], opd["lost"], opd["decimated"]) == (math.ceil(NUM_TICKS / DECIMATION), 0, 0)
     assert "rosbags" in json.loads(custom["eclips.package_versions"])
 
 
@@ -167,10 +156,10 @@ def test_a_message_that_cannot_be_written_is_counted_and_reported(ros_context, t
     recorder = RecorderNode(context=ros_context, parameter_overrides=[
         Parameter("output_dir", value=str(tmp_path)), Parameter("run_name", value="closed")])
     recorder.recorder.close()          # the bag is gone: every write now fails
-    recorder.on_message(TOPIC_TRUE_RESIDUAL, b"\x00\x01\x00\x00")
+    recorder.on_message(TOPIC_COMMAND, b"\x00\x01\x00\x00")
     status = recorder.status()
     assert status.frames_rejected == 1 and "not open" in status.message
-    assert recorder.recorder.counters[TOPIC_TRUE_RESIDUAL].failed == 1
+    assert recorder.recorder.counters[TOPIC_COMMAND].failed == 1
     recorder.destroy_node()
 
 
@@ -197,7 +186,7 @@ def test_core_decimates_from_the_first_message_and_counts_unknown_topics(tmp_pat
 
 @pytest.mark.parametrize("msgtype, field", [("ModalVector", "frame_index"), ("OpdFrame", "frame_index"),
                                             ("WfsFrame", "frame_index"), ("DmCommand", "frame_index"),
-                                            ("DmSurface", "command_frame_index")])
+                                            ("DmSurface", "command_frame_index"), ("DmState", "state_index")])
 @pytest.mark.parametrize("frame_id", ["", "pupil", "abc"])
 def test_frame_counter_is_read_in_place_from_the_cdr_bytes(msgtype, field, frame_id):
     from rclpy.serialization import serialize_message

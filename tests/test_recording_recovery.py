@@ -17,8 +17,8 @@ from eclips_analysis.recording import (KEY_CONFIG_YAML, KEY_RECOVERY, RecoveryEr
 from eclips_bringup.nodes import executable_path
 from eclips_common.isolation import isolated_environment
 from eclips_common.msgconv import to_float64_field
-from eclips_common.qos import LOOP_QOS
-from eclips_msgs.msg import ModalVector
+from eclips_common.qos import LOOP_QOS, TOPIC_COMMAND, VECTOR_QOS
+from eclips_msgs.msg import DmCommand, ModalVector
 
 MODAL = "eclips_msgs/msg/ModalVector"
 # The ModalVector topics the recorder subscribed to before DmCommand carried the series.
@@ -43,7 +43,7 @@ def test_sigkilled_recorder_process_is_recovered(ros_context, tmp_path):
     bag = tmp_path / "killed"
     try:
         node = Node("publisher", context=ros_context)
-        pubs = [node.create_publisher(ModalVector, t, LOOP_QOS) for t in (TOPIC_TRUE_RESIDUAL, TOPIC_RECONSTRUCTED)]
+        pubs = [node.create_publisher(DmCommand, TOPIC_COMMAND, VECTOR_QOS)]
         deadline = time.monotonic() + 30
         while not all(p.get_subscription_count() for p in pubs):
             assert process.poll() is None, "recorder exited"
@@ -54,7 +54,8 @@ def test_sigkilled_recorder_process_is_recovered(ros_context, tmp_path):
         num_frames = 300
         for k in range(num_frames):
             for pub in pubs:
-                pub.publish(ModalVector(frame_index=k, coefficients_m=to_float64_field(np.ones(4) * k)))
+                pub.publish(DmCommand(answers_frame_index=k, frame_index=k,
+                                      true_residual_m=to_float64_field(np.ones(4) * k)))
             time.sleep(0.004)
         # Longer than flush_interval_s: everything published is on disk.
         time.sleep(0.8)
@@ -68,13 +69,12 @@ def test_sigkilled_recorder_process_is_recovered(ros_context, tmp_path):
 
     assert not (bag / "metadata.yaml").exists()
     with pytest.raises(Exception):
-        read_frames(bag, TOPIC_TRUE_RESIDUAL)
+        read_frames(bag, TOPIC_COMMAND)
     files = sorted(p.name for p in bag.iterdir())
     report = recover_bag(bag)
     recovered = tmp_path / "killed.recovered"
-    assert report.path == str(recovered) and report.messages_by_topic[TOPIC_TRUE_RESIDUAL] == num_frames
-    assert read_frames(recovered, TOPIC_TRUE_RESIDUAL) == list(range(num_frames))
-    assert read_frames(recovered, TOPIC_RECONSTRUCTED) == list(range(num_frames))
+    assert report.path == str(recovered) and report.messages_by_topic[TOPIC_COMMAND] == num_frames
+    assert read_frames(recovered, TOPIC_COMMAND) == list(range(num_frames))
     info = yaml.safe_load((recovered / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     assert info["custom_data"][KEY_CONFIG_YAML] == config.read_text()
     assert json.loads(info["custom_data"][KEY_RECOVERY])["source_file"] == "killed.mcap"

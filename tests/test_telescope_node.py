@@ -7,13 +7,13 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from eclips_common.msgconv import from_float64_field, seconds_from_stamp
-from eclips_common.qos import LOOP_QOS, TOPIC_DM_SURFACE, TOPIC_OPD
+from eclips_common.qos import LOOP_QOS, RECORD_QOS, TOPIC_DM_STATE, TOPIC_OPD, TOPIC_RECORD_OPD
 from eclips_disturbance.bags import write_opd_bag
 from eclips_disturbance.pca import pca
 from eclips_disturbance.replay import TelescopeSource
 from eclips_disturbance.synthetic import generate_sample
 from eclips_disturbance.telescope_node import TelescopeNode
-from eclips_msgs.msg import DmSurface, OpdFrame
+from eclips_msgs.msg import DmState, OpdFrame
 
 RATE_HZ = 100.0
 
@@ -34,21 +34,27 @@ def telescope(ros_context, small_bag, **overrides):
 
 
 def test_lockstep_replays_every_frame_of_the_bag_as_the_loop_answers(ros_context, spin_until, small_bag):
-    node = telescope(ros_context, small_bag, timing="lockstep", lockstep_lookahead_frames=0, wait_for_loop=False)
     probe = Node("fake_loop", context=ros_context)
-    answer = probe.create_publisher(DmSurface, TOPIC_DM_SURFACE, LOOP_QOS)
-    frames = []
+    answer = probe.create_publisher(DmState, TOPIC_DM_STATE, LOOP_QOS)
+    frames, recorded = [], []
 
     def on_opd(msg):
         frames.append(msg)
         # Before the answer, nothing more may arrive (lookahead 0).
-        answer.publish(DmSurface(answers_frame_index=msg.frame_index))
+        answer.publish(DmState(state_index=msg.frame_index, answers_frame_index=msg.frame_index))
 
     probe.create_subscription(OpdFrame, TOPIC_OPD, on_opd, LOOP_QOS)
+    probe.create_subscription(OpdFrame, TOPIC_RECORD_OPD, recorded.append, RECORD_QOS)
+    # recorded: frame 0 waits for the recorder's subscription too.
+    node = telescope(ros_context, small_bag, timing="lockstep", lockstep_lookahead_frames=0, wait_for_loop=False,
+                     record_decimation=7, recorded=True)
     expected = TelescopeSource.from_bag(small_bag, RATE_HZ, mode="once")
     assert spin_until([node, probe], lambda: node.state == "finished", timeout_s=60)
     spin_until([node, probe], lambda: False, timeout_s=0.3)
     assert [f.frame_index for f in frames] == list(range(expected.num_frames - 1))
+    assert [f.frame_index for f in recorded] == list(range(0, expected.num_frames - 1, 7))
+    assert all(r == frames[r.frame_index] for r in recorded)
+    assert node.inputs_lost == {TOPIC_DM_STATE: 0}
     for f in frames[::37]:
         k = f.frame_index
         assert seconds_from_stamp(f.header.stamp) == pytest.approx((k + 1) / RATE_HZ)

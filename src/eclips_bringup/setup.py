@@ -26,6 +26,7 @@ setup(
             'eclips_loop = eclips_bringup.loop:main',
             'eclips_demo = eclips_bringup.demo:main',
             'eclips_sweep = eclips_bringup.sweep:main',
+            'loop_container = eclips_bringup.container:main',
         ],
     },
 )

@@ -1,9 +1,10 @@
 """Recorder node: every loop topic into one rosbag2 MCAP bag per run.
 
 Subscriptions are ``raw``: rclpy hands over the serialized CDR bytes, which go
-into the bag as they are (no deserialisation, ~10 us per message). Small topics
-are written at full rate, large ones (full frames) one message in
-``large_topic_decimation``; the bag time of a message is its receive time, as
+into the bag as they are (no deserialisation, ~10 us per message). Every message
+received is written: the RTC's commands (which carry each frame's estimate and
+ground truth) at the loop rate, and the full frames that the telescope, WFS and DM
+publish one in ``record_decimation`` on their ``/record`` topics; the bag time of a message is its receive time, as
 ``ros2 bag record`` does. A message that could not be written is counted in
 LoopStatus ``frames_rejected`` and logged; frames that never reached the
 recorder (jumps of the frame counter every loop message carries after its
@@ -37,7 +38,8 @@ from rclpy.serialization import deserialize_message, serialize_message
 
 from eclips_common.node import LoopNode, run_node
 from eclips_common.params import Param, ParameterError, declare_parameters
-from eclips_common.qos import LOOP_QOS, LOOP_TOPICS, STATUS_QOS, TOPIC_EVENTS, TOPIC_STATUS, VECTOR_QOS
+from eclips_common.qos import (LOOP_QOS, RECORD_QOS, RECORDED_TOPICS, STATUS_QOS, TOPIC_EVENTS, TOPIC_STATUS,
+                               VECTOR_QOS)
 from eclips_msgs.msg import LoopEvent, LoopStatus
 
 from .loop_events import EventKind, NodeLiveness
@@ -48,8 +50,6 @@ PARAMS = [
     Param("output_dir", "runs", "folder that receives the run bag"),
     Param("run_name", "", "bag folder name inside output_dir ('' = run_<UTC date and time>)"),
     Param("config_file", "", "parameter YAML of the run; its full text is stored in the bag"),
-    Param("large_topic_decimation", 10, "record one large-topic message (full frame) in this many",
-          min_value=1, max_value=1_000_000),
     Param("small_queue_depth", 1000, "subscription history of a small topic [messages]",
           min_value=1, max_value=100_000),
     Param("large_queue_depth", 10, "subscription history of a large topic [messages]",
@@ -67,22 +67,25 @@ def topic_qos(topic: str) -> QoSProfile:
     """QoS the loop publishes ``topic`` with."""
     if topic == TOPIC_STATUS:
         return STATUS_QOS
-    return VECTOR_QOS if LOOP_TOPICS[topic][1] == "small" and topic != TOPIC_EVENTS else LOOP_QOS
+    if topic == TOPIC_EVENTS:
+        return LOOP_QOS
+    return VECTOR_QOS if RECORDED_TOPICS[topic][1] == "small" else RECORD_QOS
 
 
-def subscription_qos(topic: str, size: str, depth: int) -> QoSProfile:
+def subscription_qos(topic: str, size: str, depth: int, timing: str = "lockstep") -> QoSProfile:
     """The recorder's QoS for ``topic``: the publishers' own, adapted so as not to disturb them.
 
     DDS acknowledges a sample once it is in the reader's history, whatever the
     Python side is doing: a deep history lets the recorder's callbacks fall
     behind for a while (CPU contention on two cores) without losing small
-    messages, where the loop's depth of 10 allows 10 ms at 1 kHz. Large topics
-    (kept 1 in N anyway) are read best effort: a slow reliable reader makes the
-    loop's publishers resend 32-128 KiB frames, which slows the loop itself.
+    messages. In real time, large topics (full frames, one in N) are read best
+    effort: a slow reliable reader makes the loop's publishers resend 32-128 KiB
+    frames, which slows the loop itself. In lockstep time waits for the loop, and
+    every recorded frame is read reliably: the record is complete.
     """
     qos = copy.copy(topic_qos(topic))
     qos.depth = max(qos.depth, depth)
-    if size == "large":
+    if size == "large" and timing == "realtime":
         qos.reliability = ReliabilityPolicy.BEST_EFFORT
     return qos
 
@@ -94,7 +97,7 @@ def message_class(msgtype: str):
 
 
 class RecorderNode(LoopNode):
-    """Records LOOP_TOPICS; see the module docstring."""
+    """Records RECORDED_TOPICS; see the module docstring."""
 
     def __init__(self, **node_kwargs):
         super().__init__("recorder", **node_kwargs)
@@ -111,10 +114,10 @@ class RecorderNode(LoopNode):
         path = Path(p["output_dir"]) / run_name
         if path.exists():
             raise ParameterError(self.get_name(), "run_name", f"names an existing path {path}")
+        # Full frames come one in N (counters jump by N): only full-rate topics count gaps.
         specs = [TopicSpec(topic, msgtype, qos_from_profile(topic_qos(topic)),
-                           p["large_topic_decimation"] if size == "large" else 1,
-                           counts_frames=topic not in UNCOUNTED_TOPICS)
-                 for topic, (msgtype, size) in LOOP_TOPICS.items()]
+                           counts_frames=size == "small" and topic not in UNCOUNTED_TOPICS)
+                 for topic, (msgtype, size) in RECORDED_TOPICS.items()]
         self.recorder = RunRecorder(path, specs, flush_interval_s=p["flush_interval_s"], reporter=self.get_name(),
                                     custom_data=run_configuration(config_yaml, p["config_file"], run_name))
         try:
@@ -129,14 +132,13 @@ class RecorderNode(LoopNode):
         self.create_timer(p["node_silent_after_s"] / 5, self.check_liveness)
         self.write_failure_reported = False
         self.received = 0
-        for spec, (_, size) in zip(specs, LOOP_TOPICS.values()):
+        for spec, (_, size) in zip(specs, RECORDED_TOPICS.values()):
             depth = p["large_queue_depth"] if size == "large" else p["small_queue_depth"]
             self.create_subscription(message_class(spec.msgtype), spec.topic,
                                      partial(self.on_message, spec.topic),
-                                     subscription_qos(spec.topic, size, depth),
+                                     subscription_qos(spec.topic, size, depth, self.timing),
                                      raw=True)
-        self.get_logger().info(f"recording {len(specs)} topics into {path} "
-                               f"(large topics 1 in {p['large_topic_decimation']})")
+        self.get_logger().info(f"recording {len(specs)} topics into {path}")
 
     def drain(self, executor, idle_s: float = 0.2, limit_s: float = 3.0) -> None:
         """Write what is still queued when the stop comes, until nothing arrives for ``idle_s``.

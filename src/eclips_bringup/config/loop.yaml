@@ -7,6 +7,12 @@
 # with a copy of this file completed with the run's choices and generated inputs
 # (bag, basis, calibration, optimised controllers); pass --params-file to run a
 # file of your own instead.
+# How the loop's nodes share processes (eclips_bringup.nodes): composed (telescope, WFS,
+# RTC and DM in one process, intra-process DDS; the recorder apart), processes (one
+# each), or groups: e.g. groups: ["telescope,wfs,dm", "rtc"].
+eclips_loop:
+  ros__parameters:
+    deployment: composed
 /**:
   ros__parameters:
     rate_hz: 1000.0            # loop frame rate [Hz]; the WFS exposes for the whole frame
@@ -16,13 +22,18 @@
     pixels_across: 64          # WFS detector pixels across the pupil
     num_modes: 10              # controlled modes (first PCA modes of the series)
     basis_file: ""             # control basis (PcaBasis npz stored with the bag)
+    num_actuators_across: 64   # DM actuators across the pupil (the DM and the WFS's model of it)
+    # Full frames (OPD, WFS image, DM surface) published on the /record topics, one in N
+    # (0 = none); `recorded` makes every node wait for the recorder before frame 0.
+    record_decimation: 10
+    recorded: false
     # SCHED_FIFO priority of each node's threads, 0 = the normal scheduler. Needs
     # CAP_SYS_NICE or an rtprio limit. `eclips_loop --realtime-priority N` sets
     # telescope N+4, dm N+3, rtc N+2, wfs N+1, recorder N (eclips_common.realtime).
     realtime_priority: 0
 telescope:
   ros__parameters:
-    source: bag                # bag, synthetic (generated at start-up) or placeholder
+    source: bag                # bag, or synthetic (generated at start-up)
     bag_path: ""
     replay_mode: loop
     exposure_average: true     # publish the OPD averaged over each exposure (H_WFS)
@@ -53,11 +64,12 @@ rtc:
     # frame on 10 modes at M_V = 11 and 100 Hz: raise it for faint stars with gains
     # not optimised for them.
     divergence_threshold_m: 1.0e-9
+    # Frames after the loop closes (start, resume after an outage) that the divergence
+    # detector does not judge: the start-up transient, and late first commands.
+    divergence_grace_frames: 100
 dm:
   ros__parameters:
-    num_actuators_across: 64
     stroke_m: 1.0e-6           # surface stroke of each actuator [m]
 recorder:
   ros__parameters:
     output_dir: runs
-    large_topic_decimation: 10 # OPD, WFS and DM frames: one in N recorded

@@ -1,7 +1,7 @@
-"""The loop's nodes built in one process, from the same parameter file as the processes.
+"""The loop's nodes built in the caller's process and context, from a run's parameter file.
 
-Tests and notebooks spin this composition in an executor; ``eclips_loop`` runs the
-same nodes as separate processes.
+Tests and notebooks spin this composition in an executor of their own;
+``eclips_loop`` runs the same nodes in the processes of the run's deployment.
 """
 from __future__ import annotations
 
@@ -32,10 +32,9 @@ def compose(context, params_file: str, overrides: dict | None = None) -> list:
     overrides : dict, optional
         ``{node_name: {parameter: value}}`` applied over the file.
     """
-    from eclips_disturbance.telescope_node import TelescopeNode
-    from eclips_dm.dm_node import DmNode
-    from eclips_rtc.rtc_node import RtcNode
-    from eclips_wfs.wfs_node import WfsNode
+    from .container import node_class
+    from .nodes import LOOP_NODES
     overrides = overrides or {}
-    return [cls(context=context, parameter_overrides=node_parameters(params_file, name, overrides.get(name)))
-            for name, cls in (("telescope", TelescopeNode), ("wfs", WfsNode), ("rtc", RtcNode), ("dm", DmNode))]
+    return [node_class(spec.name)(context=context,
+                                  parameter_overrides=node_parameters(params_file, spec.name, overrides.get(spec.name)))
+            for spec in LOOP_NODES]

@@ -1,4 +1,4 @@
-"""Run the whole loop, every node in its own process.
+"""Run the whole loop: its nodes in the processes of the run's deployment (eclips_bringup.nodes).
 
 Either from a run's choices (the inputs are generated and cached, the controllers
 optimised, a run folder written)::
@@ -27,8 +27,12 @@ import yaml
 from eclips_common.isolation import allocate_domain_id, isolated_environment
 
 from .monitor import StatusMonitor
-from .nodes import LOOP_NODES, RECORDED_LOOP, RECORDER
+from .nodes import RECORDER, deployment_specs
 from .supervisor import Supervisor
+
+#: Section of the parameter file that says how the loop is deployed (see eclips_bringup.nodes).
+LOOP_SECTION = "eclips_loop"
+DEFAULT_DEPLOYMENT = "composed"
 
 #: Nodes whose exit does not end a run.
 NON_ESSENTIAL = frozenset({RECORDER.name})
@@ -36,48 +40,56 @@ NON_ESSENTIAL = frozenset({RECORDER.name})
 _REFUSED_AT_START = 2
 
 
-def _params_without_recorder(params_file: str) -> str | None:
-    """A copy of ``params_file`` whose telescope waits for one OPD subscriber less, or None if it need not.
+def deployment_of(params_file: str) -> tuple:
+    """Process specs of the run in ``params_file``: its ``eclips_loop`` deployment, and the
+    recorder when its ``/**`` section says the run is ``recorded``.
 
-    prepare_run makes the telescope wait for the WFS and the recorder before frame
-    0 (``min_subscribers``); once the recorder is gone it would wait forever.
+    Raises
+    ------
+    ValueError
+        If the file cannot be parsed or names an impossible deployment.
     """
-    params = yaml.safe_load(Path(params_file).read_text("utf8"))
-    telescope = (params.get("telescope") or {}).get("ros__parameters") or {}
-    if telescope.get("min_subscribers", 1) < 2:
-        return None
-    telescope["min_subscribers"] -= 1
-    path = Path(params_file).with_suffix(".without_recorder.yaml")
-    path.write_text(yaml.safe_dump(params, sort_keys=False), "utf8")
-    return str(path)
+    try:
+        params = yaml.safe_load(Path(params_file).read_text("utf8")) or {}
+    except (OSError, yaml.YAMLError) as exc:
+        raise ValueError(f"parameter file {params_file} cannot be read: {exc}") from exc
+    section = (params.get(LOOP_SECTION) or {}).get("ros__parameters") or {}
+    recorded = bool(((params.get("/**") or {}).get("ros__parameters") or {}).get("recorded", False))
+    return deployment_specs(section.get("deployment", DEFAULT_DEPLOYMENT), section.get("groups", ()), recorded)
 
 
-def run_loop(params_file: str, wall_time_s: float = 0.0, domain_id: int | None = None,
-             nodes=LOOP_NODES) -> int:
+def run_loop(params_file: str, wall_time_s: float = 0.0, domain_id: int | None = None, specs=None) -> int:
     """Start the loop, run it until it finishes, a signal, or ``wall_time_s``; stop it.
 
-    A node of :data:`NON_ESSENTIAL` (the recorder) that exits is reported at once
-    and the loop runs on; if it refused its parameters at start-up (an unwritable
-    ``output_dir``), a telescope still waiting for it is started again without
-    waiting for it. Any other node that exits ends the run.
+    ``specs`` are the processes (default: the file's deployment, :func:`deployment_of`).
+    A process of :data:`NON_ESSENTIAL` (the recorder) that exits during the run is
+    reported at once and the loop runs on; one that refused its parameters at
+    start-up (an unwritable ``output_dir``) ends the run before its first frame.
+    Any other process that exits ends the run.
 
     Returns an exit status: 0 when every node ran to the end and stopped cleanly.
     """
     if not os.path.isfile(params_file):
         print(f"eclips_loop: parameter file not found: {params_file}", file=sys.stderr)
         return 2
+    try:
+        specs = deployment_of(params_file) if specs is None else specs
+    except ValueError as exc:
+        print(f"eclips_loop: error: {exc}", file=sys.stderr)
+        return 2
     domain_id = allocate_domain_id() if domain_id is None else domain_id
-    supervisor = Supervisor(nodes, params_file, isolated_environment(domain_id))
+    supervisor = Supervisor(specs, params_file, isolated_environment(domain_id))
     stop_requested = []
 
     def request_stop(signum, _frame):
         stop_requested.append(signum)
 
     previous = {s: signal.signal(s, request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    print(f"eclips_loop: starting {len(nodes)} nodes on ROS domain {domain_id} "
+    names = {name for spec in specs for name in spec.nodes}
+    print(f"eclips_loop: starting {len(names)} nodes in {len(specs)} processes "
+          f"({', '.join(spec.name for spec in specs)}) on ROS domain {domain_id} "
           f"(localhost only), parameters {params_file}", flush=True)
     monitor = StatusMonitor(domain_id)
-    names = {spec.name for spec in nodes}
     announced = []
     # Non-essential nodes that exited: no longer watched by the supervisor, reported at the end.
     dropped = {}
@@ -93,19 +105,10 @@ def run_loop(params_file: str, wall_time_s: float = 0.0, domain_id: int | None =
         print(f"eclips_loop: WARNING: {name} exited with status {code} during the run; the loop runs on "
               f"without it{' (no record of this run)' if name == RECORDER.name else ''}",
               file=sys.stderr, flush=True)
-        telescope = monitor.latest.get("telescope")
-        if (name == RECORDER.name and code == _REFUSED_AT_START and "telescope" in supervisor.processes
-                and (telescope is None or telescope.frames_processed == 0)):
-            without = _params_without_recorder(supervisor.params_file)
-            if without is not None:
-                print(f"eclips_loop: starting the telescope again with {without}: it was waiting for the "
-                      "recorder's subscription", file=sys.stderr, flush=True)
-                supervisor.params_file = without
-                supervisor.stop_node("telescope")
-                supervisor.start_node(next(spec for spec in nodes if spec.name == "telescope"))
 
     deadline_s = time.monotonic() + wall_time_s if wall_time_s > 0 else None
     exited = {}
+    refused = []
     try:
         supervisor.start()
         while True:
@@ -114,6 +117,13 @@ def run_loop(params_file: str, wall_time_s: float = 0.0, domain_id: int | None =
                 break
             exited = supervisor.wait(remaining_s, should_stop=should_stop)
             if not exited or set(exited) - NON_ESSENTIAL:
+                break
+            telescope = monitor.latest.get("telescope")
+            if exited.get(RECORDER.name) == _REFUSED_AT_START and (telescope is None or
+                                                                   telescope.frames_processed == 0):
+                print("eclips_loop: error: the recorder refused its parameters (its message is above); "
+                      "the run stops before its first frame", file=sys.stderr, flush=True)
+                refused.append(True)
                 break
             for name, code in exited.items():
                 drop(name, code)
@@ -127,6 +137,8 @@ def run_loop(params_file: str, wall_time_s: float = 0.0, domain_id: int | None =
         time.sleep(0.3)
         monitor.close()
     print(monitor.summary(), flush=True)
+    if refused:
+        return _REFUSED_AT_START
     if exited:
         print(f"eclips_loop: node(s) exited during the run: {exited}", file=sys.stderr)
         return 1
@@ -177,8 +189,7 @@ def main(argv=None) -> int:
     except (ValueError, OSError) as exc:
         print(f"eclips_loop: error: {exc}", file=sys.stderr)
         return 2
-    nodes = RECORDED_LOOP if spec.record else LOOP_NODES
-    return run_loop(str(params_file), args.wall_time_s, args.domain_id, nodes)
+    return run_loop(str(params_file), args.wall_time_s, args.domain_id)
 
 
 if __name__ == "__main__":

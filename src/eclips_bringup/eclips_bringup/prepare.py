@@ -25,7 +25,7 @@ from eclips_rtc.calibrate import calibrate_basis
 from eclips_rtc.transfer import LoopModel
 from eclips_wfs.calibration import Calibration
 
-from .nodes import default_params_file
+from .nodes import DEPLOYMENTS, default_params_file, deployment_specs
 
 
 
@@ -36,7 +36,9 @@ class RunSpec:
     ``bag_path`` replays a bag of one's own (with its basis) instead of the sample;
     ``time_log_dir`` makes every node write its per-frame event times there;
     ``realtime_priority`` > 0 runs the nodes under SCHED_FIFO from that base
-    priority (`eclips_common.realtime.loop_priorities`).
+    priority (`eclips_common.realtime.loop_priorities`); ``deployment`` is
+    ``composed``, ``processes`` or the groups of a grouped deployment separated
+    by ``|`` (e.g. ``telescope,wfs,dm|rtc``; `eclips_bringup.nodes`).
     """
 
     sample: str = "B"
@@ -49,7 +51,8 @@ class RunSpec:
     duration_s: float = 5.0
     timing: str = "lockstep"
     seed: int = 1
-    large_topic_decimation: int = 10
+    record_decimation: int = 10
+    deployment: str = "composed"
     series_duration_s: float = 20.0
     grid_size_px: int = 128
     record: bool = True
@@ -63,6 +66,13 @@ class RunSpec:
         if not self.duration_s > 0:
             raise ValueError(f"duration_s must be > 0, got {self.duration_s}")
         loop_priorities(self.realtime_priority)
+        deployment_specs(*self.deployment_groups())
+
+    def deployment_groups(self) -> tuple[str, list[str]]:
+        """``deployment`` as the parameter file's ``deployment`` and ``groups``."""
+        if self.deployment in DEPLOYMENTS:
+            return self.deployment, []
+        return "groups", self.deployment.split("|")
 
     @property
     def num_frames(self) -> int:
@@ -130,15 +140,17 @@ def prepare_run(spec: RunSpec, run_dir: Path, bags_dir: Path = Path("bags"),
     params = yaml.safe_load(Path(template or default_params_file()).read_text())
     _update(params, "/**", rate_hz=float(spec.rate_hz), timing=spec.timing, delay_frames=float(spec.delay_frames),
             grid_size_px=int(spec.grid_size_px), num_modes=int(spec.num_modes), basis_file=str(basis_file),
-            pixels_across=int(spec.pixels_across), time_log_dir=str(spec.time_log_dir))
-    _update(params, "telescope", source="bag", bag_path=str(bag), max_frames=spec.num_frames,
-            min_subscribers=2 if spec.record else 1)
+            pixels_across=int(spec.pixels_across), time_log_dir=str(spec.time_log_dir),
+            recorded=bool(spec.record), record_decimation=int(spec.record_decimation) if spec.record else 0)
+    deployment, groups = spec.deployment_groups()
+    # rcl's parameter-file parser refuses an empty list: groups only for a grouped deployment.
+    _update(params, "eclips_loop", deployment=deployment, **({"groups": groups} if groups else {}))
+    _update(params, "telescope", source="bag", bag_path=str(bag), max_frames=spec.num_frames)
     _update(params, "wfs", magnitude_v=float(spec.magnitude_v), seed=int(spec.seed))
     _update(params, "rtc", calibration_file=str(calibration_file), controller_file=str(controller_file))
     for node, priority in loop_priorities(spec.realtime_priority).items():
         _update(params, node, realtime_priority=priority)
     params_file = run_dir / "params.yaml"
-    _update(params, "recorder", output_dir=str(run_dir), run_name="bag", config_file=str(params_file),
-            large_topic_decimation=int(spec.large_topic_decimation))
+    _update(params, "recorder", output_dir=str(run_dir), run_name="bag", config_file=str(params_file))
     params_file.write_text(yaml.safe_dump(params, sort_keys=False))
     return params_file

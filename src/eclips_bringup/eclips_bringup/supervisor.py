@@ -1,4 +1,4 @@
-"""Run loop nodes as separate OS processes and stop them cleanly.
+"""Run the loop's processes (one node each, or several composed in one) and stop them cleanly.
 
 Each child runs in its own session (a Ctrl-C in the terminal reaches only the
 supervisor, which then stops the children in order) and is asked by the kernel
@@ -16,7 +16,7 @@ import subprocess
 import time
 from dataclasses import dataclass, field
 
-from .nodes import NodeSpec, executable_path
+from .nodes import NodeSpec
 
 _PR_SET_PDEATHSIG = 1
 
@@ -31,8 +31,9 @@ class Supervisor:
 
     Parameters
     ----------
-    specs : sequence of NodeSpec
-        Nodes to start, in start order; they are stopped in reverse order.
+    specs : sequence of NodeSpec or GroupSpec
+        Processes to start, in start order (``nodes.deployment_specs``); they
+        are stopped in reverse order.
     params_file : str
         ROS 2 parameter file passed to every node.
     env : dict
@@ -43,8 +44,9 @@ class Supervisor:
     Attributes
     ----------
     processes : dict
-        The current process of each started node, by name, in start order (a
-        restarted node keeps its place, so :meth:`stop` keeps the order).
+        The current process of each started spec, by its name (a node's, or
+        ``a+b`` for a group), in start order (a restarted one keeps its place,
+        so :meth:`stop` keeps the order).
     """
 
     specs: tuple
@@ -65,18 +67,24 @@ class Supervisor:
             self.start_node(spec)
 
     def start_node(self, spec: NodeSpec, params_file: str | None = None) -> subprocess.Popen:
-        """Start one node, with ``params_file`` instead of the supervisor's if given."""
-        command = [executable_path(spec.package, spec.executable), "--ros-args",
-                   "--params-file", params_file or self.params_file, "-r", f"__node:={spec.name}"]
-        process = subprocess.Popen(command, env=self.env, start_new_session=True,
+        """Start one process, with ``params_file`` instead of the supervisor's if given."""
+        process = subprocess.Popen(spec.command(params_file or self.params_file), env=self.env,
+                                   start_new_session=True,
                                    preexec_fn=_die_with_parent)
         self.processes[spec.name] = process
         self._started_specs[spec.name] = spec
         return process
 
+    def process_name(self, node_name: str) -> str:
+        """Name of the process running node ``node_name`` (its own, or its group's)."""
+        return next(name for name, spec in self._started_specs.items() if node_name in spec.nodes)
+
     def kill_node(self, name: str) -> int:
-        """Kill node ``name`` with SIGKILL (a crash: no clean-up, no last status); return its exit status."""
-        process = self.processes[name]
+        """Kill the process of node ``name`` with SIGKILL (a crash: no clean-up, no last status).
+
+        In a composed deployment that kills every node of its process. Returns the exit status.
+        """
+        process = self.processes[self.process_name(name)]
         if process.poll() is None:
             process.kill()
             process.wait()

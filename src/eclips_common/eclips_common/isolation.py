@@ -4,11 +4,8 @@ A run (the loop supervisor, or one test session) takes a domain id no other live
 run on this machine holds: it locks ``<tmp>/eclips-domains/<id>.lock`` with
 ``flock`` for its lifetime, so the lock vanishes with the process even on SIGKILL.
 
-Its processes also announce a 2 s DDS participant lease instead of Fast DDS's
-20 s: a SIGKILLed node stays matched until its lease expires, and the reliable
-publishers feeding it were seen to block for 3 s to over 40 s meanwhile (a
-killed WFS stalled the telescope); with 2 s the loop and a restarted node go on
-at once.
+Its processes use the project's Fast DDS profile (``config/fastdds_loop.xml`` of
+eclips_common: a 2 s participant lease, a 10 ms writer heartbeat; the file says why).
 """
 from __future__ import annotations
 
@@ -18,23 +15,20 @@ import random
 import tempfile
 from pathlib import Path
 
+from ament_index_python.packages import get_package_share_directory
+
 # Fast DDS derives ports from the domain id; 1..101 stays clear of the default
 # domain 0 and of the ephemeral port range on Linux.
 DOMAIN_IDS = range(1, 102)
 _held = []
 
-LEASE_PROFILE_XML = """<?xml version="1.0" encoding="UTF-8" ?>
-<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <profiles>
-    <participant profile_name="eclips_short_lease" is_default_profile="true">
-      <rtps><builtin><discovery_config>
-        <leaseDuration><sec>2</sec></leaseDuration>
-        <leaseAnnouncement><nanosec>500000000</nanosec></leaseAnnouncement>
-      </discovery_config></builtin></rtps>
-    </participant>
-  </profiles>
-</dds>
-"""
+#: The Fast DDS profile every run uses (why each setting: the file's comments).
+PROFILE_FILENAME = "fastdds_loop.xml"
+
+
+def fastdds_profile() -> str:
+    """Path of the installed Fast DDS profile of the loop (``share/eclips_common/config``)."""
+    return os.path.join(get_package_share_directory("eclips_common"), "config", PROFILE_FILENAME)
 
 
 def _lock_dir() -> Path:
@@ -67,7 +61,7 @@ def allocate_domain_id(seed: int | None = None) -> int:
 
 
 def isolated_environment(domain_id: int, base: dict | None = None) -> dict:
-    """Environment for child processes: localhost-only discovery on ``domain_id``, short lease.
+    """Environment for child processes: localhost-only discovery on ``domain_id``, the loop's Fast DDS profile.
 
     A Fast DDS profile file the caller's environment already names is kept.
     """
@@ -75,17 +69,16 @@ def isolated_environment(domain_id: int, base: dict | None = None) -> dict:
     env["ROS_DOMAIN_ID"] = str(domain_id)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     if not env.get("FASTRTPS_DEFAULT_PROFILES_FILE") and not env.get("FASTDDS_DEFAULT_PROFILES_FILE"):
-        profile = _lock_dir() / "fastdds_short_lease.xml"
-        if not profile.exists() or profile.read_text() != LEASE_PROFILE_XML:
-            tmp = profile.with_name(f"{profile.name}.{os.getpid()}")
-            tmp.write_text(LEASE_PROFILE_XML)
-            os.replace(tmp, profile)
-        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(profile)
+        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = fastdds_profile()
     return env
 
 
 def node_pids(domain_id: int) -> dict[str, int]:
-    """PIDs of the node processes running on ``domain_id``, by node name (``__node:=`` remap)."""
+    """PIDs of the node processes running on ``domain_id``, by node name.
+
+    A node process names its node with a ``__node:=`` remap; a process of several
+    composed nodes (``loop_container``) names them after ``--nodes``.
+    """
     pids = {}
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
@@ -97,7 +90,9 @@ def node_pids(domain_id: int) -> dict[str, int]:
             continue
         if f"ROS_DOMAIN_ID={domain_id}".encode() not in environ:
             continue
-        for argument in arguments:
+        for i, argument in enumerate(arguments):
             if argument.startswith(b"__node:="):
                 pids[argument[len(b"__node:="):].decode()] = int(entry.name)
+            elif argument == b"--nodes" and i + 1 < len(arguments):
+                pids.update((name, int(entry.name)) for name in arguments[i + 1].decode().split(",") if name)
     return pids

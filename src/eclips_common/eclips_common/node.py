@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import gc
+import math
 import os
 import signal
 import sys
@@ -15,11 +16,12 @@ from rclpy.signals import SignalHandlerOptions
 from eclips_msgs.msg import LoopStatus
 
 from .msgconv import stamp_from_seconds
-from .params import Param, ParameterError, declare_parameters
+from .params import TIMING, Param, ParameterError, declare_parameters
 from .qos import STATUS_QOS, TOPIC_STATUS
 from .realtime import REALTIME_PRIORITY, set_process_priority
 from .scheduler import WallClockScheduler
 from .timing_log import FrameTimeLog
+from .wire import stamp_fields
 
 TIME_LOG_DIR = Param("time_log_dir", "", "write per-frame event times to <dir>/<node>.npz when the node "
                      "stops ('' = off; for the latency benchmark)")
@@ -47,7 +49,13 @@ class LoopNode(Node):
         self._busy_max_s = 0.0
         self.latency_last_s = 0.0
         self.last_message = ""
-        common = declare_parameters(self, [TIME_LOG_DIR, REALTIME_PRIORITY])
+        # Per input topic: last message counter seen, and counters skipped (never arrived).
+        self._input_last = {}
+        self.inputs_lost = {}
+        self.warnings_repeated = 0
+        self._warned_s = {}
+        common = declare_parameters(self, [TIME_LOG_DIR, REALTIME_PRIORITY, TIMING])
+        self.timing = common["timing"]
         log_dir = common["time_log_dir"]
         self.realtime_priority = common["realtime_priority"]
         self.times = FrameTimeLog(f"{log_dir}/{self.get_name()}.npz" if log_dir else "")
@@ -56,14 +64,22 @@ class LoopNode(Node):
         self._status_timer = self.create_timer(1.0 / status_rate_hz, self.publish_status)
         self._connect_timer = self.create_timer(0.05, self._check_connected)
 
+    def add_output(self, publisher, subscribers: int = 1) -> None:
+        """A publisher that must have ``subscribers`` matched readers before the loop starts."""
+        if subscribers > 0:
+            self.outputs.append((publisher, subscribers))
+
+    def outputs_connected(self) -> bool:
+        return all(pub.get_subscription_count() >= count for pub, count in self.outputs)
+
     def _check_connected(self) -> None:
-        """Leave "waiting" once every publisher in ``outputs`` has a matched subscriber.
+        """Leave "waiting" once every publisher in ``outputs`` has its matched subscribers.
 
         Seeing a subscriber in the ROS graph does not mean it is matched: a message
         published before the match is lost, which in lockstep stalls the loop. So
         the telescope waits for every node to report it is connected.
         """
-        if all(pub.get_subscription_count() > 0 for pub in self.outputs):
+        if self.outputs_connected():
             self._connect_timer.cancel()
             if self.state == "waiting":
                 self.state = "running"
@@ -99,10 +115,46 @@ class LoopNode(Node):
         self._busy_total_s += busy_s
         self._busy_max_s = max(self._busy_max_s, busy_s)
 
-    def count_rejected(self, reason: str) -> None:
+    def count_rejected(self, reason: str, kind: str = "rejected") -> None:
         self.frames_rejected += 1
-        self.last_message = reason
-        self.get_logger().warning(reason, throttle_duration_sec=1.0)
+        self.warn(kind, reason)
+
+    def warn(self, kind: str, message: str) -> None:
+        """Log ``message`` unless a warning of ``kind`` was logged less than a second ago; count it then.
+
+        Under overload a warning per frame (each stale frame, each rejected one)
+        took a third of the RTC's CPU in logging alone: a repeated warning costs a
+        counter (``warnings_repeated`` in the status) and the status's ``message``.
+        """
+        self.last_message = message
+        now_s = time.monotonic()
+        if now_s - self._warned_s.get(kind, -math.inf) < 1.0:
+            self.warnings_repeated += 1
+            return
+        self._warned_s[kind] = now_s
+        self.get_logger().warning(message)
+
+    def stamp_like(self, source: dict) -> dict:
+        """Header stamp of an output answering ``source``: its own in lockstep (simulated time), now in real time."""
+        if self.timing == "lockstep":
+            return {"stamp_sec": source["stamp_sec"], "stamp_nanosec": source["stamp_nanosec"]}
+        return stamp_fields(time.time())
+
+    def count_input(self, topic: str, counter: int) -> int:
+        """Note message ``counter`` of input ``topic``; return how many counters it skipped (lost).
+
+        Every loop message carries a consecutive counter (frame, command or DM
+        state index): a jump is a message that never arrived. Duplicates and
+        out-of-order messages skip nothing here; the node rejects them itself.
+        """
+        last = self._input_last.get(topic)
+        self.inputs_lost.setdefault(topic, 0)
+        if last is not None and counter <= last:
+            return 0
+        lost = 0 if last is None else counter - last - 1
+        self.inputs_lost[topic] += lost
+        self._input_last[topic] = counter
+        return lost
 
     def status(self) -> LoopStatus:
         msg = LoopStatus()
@@ -118,6 +170,9 @@ class LoopNode(Node):
         msg.processing_time_max_s = self._busy_max_s
         msg.latency_last_s = self.latency_last_s
         msg.message = self.last_message
+        msg.input_topics = list(self.inputs_lost)
+        msg.inputs_lost = list(self.inputs_lost.values())
+        msg.warnings_repeated = self.warnings_repeated
         return msg
 
     def publish_status(self) -> None:
@@ -139,39 +194,56 @@ def make_executor(context=None):
 
 
 def run_node(node_class, args=None) -> int:
-    """Process entry point: init, build the node, spin until SIGINT/SIGTERM, clean up.
+    """Process entry point of one node: see :func:`run_nodes`."""
+    return run_nodes([node_class], args)
+
+
+def run_nodes(node_classes, args=None) -> int:
+    """Process entry point: init, build the nodes, spin until SIGINT/SIGTERM, clean up.
+
+    Several nodes in one process (a composed deployment) share one context, hence
+    one DDS participant: Fast DDS then delivers between them in the process,
+    without the transport. They spin in one executor, on one thread, like the
+    nodes of a ROS 2 component container.
 
     A :class:`ParameterError` at construction exits with status 2 and the message
     naming the parameter, before any topic is touched; so does a
-    ``realtime_priority`` the process may not have. A clean stop ends the
-    process (status 0) without returning.
+    ``realtime_priority`` the process may not have (the process takes the highest
+    of its nodes'). A clean stop ends the process (status 0) without returning.
 
     rclpy's own signal handling is off: the EventsExecutor spins in C++ and neither
     notices a context shut down by the handler nor survives ``shutdown()`` from
-    another thread (both hang, measured). So the node spins one event at a time
-    with a timeout and Python handlers set a flag it checks between events.
+    another thread (both hang, measured). So the nodes spin one event at a time
+    with a timeout and Python handlers set a flag checked between events.
     """
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     stop_requested = []
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop_requested.append(True))
-    try:
-        node = node_class()
-    except (ParameterError, ValueError) as exc:
-        print(f"[FATAL] {exc}", file=sys.stderr, flush=True)
+    nodes = []
+
+    def refuse(message: str) -> int:
+        print(f"[FATAL] {message}", file=sys.stderr, flush=True)
+        for node in nodes:
+            node.destroy_node()
         rclpy.try_shutdown()
         return 2
+
+    for node_class in node_classes:
+        try:
+            nodes.append(node_class())
+        except (ParameterError, ValueError) as exc:
+            return refuse(str(exc))
+    top = max(nodes, key=lambda node: node.realtime_priority)
     try:
-        # After the node is built: DDS starts its threads with the participant (the
+        # After the nodes are built: DDS starts its threads with the participant (the
         # executor's, started later, inherit the priority).
-        set_process_priority(node.realtime_priority)
+        set_process_priority(top.realtime_priority)
     except PermissionError as exc:
-        print(f"[FATAL] {ParameterError(node.get_name(), 'realtime_priority', str(exc))}", file=sys.stderr, flush=True)
-        node.destroy_node()
-        rclpy.try_shutdown()
-        return 2
+        return refuse(str(ParameterError(top.get_name(), "realtime_priority", str(exc))))
     executor = make_executor()
-    executor.add_node(node)
+    for node in nodes:
+        executor.add_node(node)
     # The start-up objects (numpy, scipy, hcipy, the models: ~190 000 in the WFS) are
     # never freed: out of the collector's reach, a full collection no longer scans
     # them, which took 83 ms in the WFS (83 frames at 1 kHz, with the GIL held).
@@ -183,16 +255,19 @@ def run_node(node_class, args=None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        node.drain(executor)
-        node.state = "stopped"
-        node.publish_status()
-        node.times.save()
+        for node in nodes:
+            node.drain(executor)
+        for node in nodes:
+            node.state = "stopped"
+            node.publish_status()
+            node.times.save()
         # Delivery is asynchronous: give the final counters time to leave.
         time.sleep(0.2)
-        executor.remove_node(node)
-        node.destroy_node()
+        for node in nodes:
+            executor.remove_node(node)
+            node.destroy_node()
         rclpy.try_shutdown()
-    # Everything that must outlive the node (bag, time log, last status) is done:
+    # Everything that must outlive the nodes (bag, time log, last status) is done:
     # skip the interpreter's final garbage collection, which took seconds in nodes
     # that had run a 1 kHz loop (seen in py-spy at exit) and got them killed at stop.
     sys.stdout.flush()

@@ -62,13 +62,17 @@ def declare_parameters(node: Node, params: list[Param]) -> dict:
     """
     values = {}
     for p in params:
+        if node.has_parameter(p.name):
+            # Declared by a base class (LoopNode declares what every loop node needs).
+            values[p.name] = node.get_parameter(p.name).value
+            continue
         try:
             value = node.declare_parameter(p.name, p.default, p.descriptor()).value
         except Exception as exc:  # rclpy raises several types for a bad override
             raise ParameterError(node.get_name(), p.name, f"was refused: {exc}") from exc
         if p.choices and value not in p.choices:
             raise ParameterError(node.get_name(), p.name,
-                                 f"is {value!r}, must be one of {', '.join(p.choices)}")
+                                 f"is {value!r}, must be one of {', '.join(map(str, p.choices))}")
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             if p.min_value is not None and value < p.min_value:
                 raise ParameterError(node.get_name(), p.name, f"is {value}, must be >= {p.min_value}")
@@ -106,3 +110,9 @@ GRID_SIZE_PX = Param("grid_size_px", 128, "pixels across the pupil grid of OPD f
 PIXELS_ACROSS = Param("pixels_across", 64, "WFS detector pixels across the pupil", choices=(8, 16, 32, 64, 128))
 NUM_MODES = Param("num_modes", 10, "controlled modes (the first of the basis)", min_value=1, max_value=10000)
 BASIS_FILE = Param("basis_file", "", "control basis (PcaBasis npz stored with the bag)")
+NUM_ACTUATORS_ACROSS = Param("num_actuators_across", 64, "DM actuators across the pupil (the DM applies them, the "
+                             "WFS turns the DM state into its OPD)", min_value=2, max_value=256)
+RECORD_DECIMATION = Param("record_decimation", 10, "full frames (OPD, WFS image, DM surface) published for the "
+                          "recorder on their /record topics: one in N; 0 = none", min_value=0, max_value=1_000_000)
+RECORDED = Param("recorded", False, "a recorder records this run: every publisher it reads waits for it before "
+                 "frame 0 (nothing before the record starts)")

@@ -16,29 +16,32 @@ LOOP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
 # under 1 MB.
 VECTOR_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                         reliability=ReliabilityPolicy.RELIABLE)
+# Full frames for the recorder (one in record_decimation): reliable, so that a
+# lockstep record is complete; a history of 100 frames is 1 s at 100 Hz decimated 1/1.
+RECORD_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                        reliability=ReliabilityPolicy.RELIABLE)
 STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
                         reliability=ReliabilityPolicy.RELIABLE)
 
+# The loop itself: one message a hop and a frame.
 TOPIC_OPD = "/telescope/opd"
 TOPIC_WFS_IMAGE = "/wfs/image"
-TOPIC_TRUE_RESIDUAL = "/wfs/true_residual"
-TOPIC_TRUE_DISTURBANCE = "/wfs/true_disturbance"
-TOPIC_RECONSTRUCTED = "/rtc/residual"
 TOPIC_COMMAND = "/rtc/command"
-TOPIC_DM_SURFACE = "/dm/surface"
+TOPIC_DM_STATE = "/dm/state"
+# Full frames for the recorder, one in record_decimation, each on its own topic.
+TOPIC_RECORD_OPD = "/record/telescope_opd"
+TOPIC_RECORD_WFS_IMAGE = "/record/wfs_image"
+TOPIC_RECORD_DM_SURFACE = "/record/dm_surface"
 TOPIC_STATUS = "/eclips/status"
 #: Loop events (eclips_msgs/LoopEvent): frame gaps, silent or restarted nodes, write failures.
 TOPIC_EVENTS = "/eclips/events"
 
-#: Every loop topic with its eclips_msgs type and whether it carries full frames
-#: (large: recorded decimated) or vectors (small: recorded at full rate).
-LOOP_TOPICS = {
-    TOPIC_OPD: ("eclips_msgs/msg/OpdFrame", "large"),
-    TOPIC_WFS_IMAGE: ("eclips_msgs/msg/WfsFrame", "large"),
-    TOPIC_DM_SURFACE: ("eclips_msgs/msg/DmSurface", "large"),
-    TOPIC_TRUE_RESIDUAL: ("eclips_msgs/msg/ModalVector", "small"),
-    TOPIC_TRUE_DISTURBANCE: ("eclips_msgs/msg/ModalVector", "small"),
-    TOPIC_RECONSTRUCTED: ("eclips_msgs/msg/ModalVector", "small"),
+#: Every topic the recorder writes, with its eclips_msgs type and whether it carries full frames
+#: (large) or vectors (small). The command carries the frame's estimate and ground truth.
+RECORDED_TOPICS = {
+    TOPIC_RECORD_OPD: ("eclips_msgs/msg/OpdFrame", "large"),
+    TOPIC_RECORD_WFS_IMAGE: ("eclips_msgs/msg/WfsFrame", "large"),
+    TOPIC_RECORD_DM_SURFACE: ("eclips_msgs/msg/DmSurface", "large"),
     TOPIC_COMMAND: ("eclips_msgs/msg/DmCommand", "small"),
     TOPIC_STATUS: ("eclips_msgs/msg/LoopStatus", "small"),
     TOPIC_EVENTS: ("eclips_msgs/msg/LoopEvent", "small"),

@@ -26,11 +26,13 @@ from __future__ import annotations
 
 import time
 
-from eclips_common.msgconv import stamp_from_seconds, to_float64_field
 from eclips_common.node import LoopNode, run_node
-from eclips_common.params import GRID_SIZE_PX, RATE_HZ, TIMING, Param, declare_parameters, load_file
-from eclips_common.qos import LOOP_QOS, STATUS_QOS, TOPIC_DM_SURFACE, TOPIC_OPD, TOPIC_STATUS
-from eclips_msgs.msg import DmSurface, LoopStatus, OpdFrame
+from eclips_common.params import (GRID_SIZE_PX, RATE_HZ, RECORD_DECIMATION, RECORDED, TIMING, Param,
+                                  declare_parameters, load_file)
+from eclips_common.qos import (LOOP_QOS, RECORD_QOS, STATUS_QOS, TOPIC_DM_STATE, TOPIC_OPD, TOPIC_RECORD_OPD,
+                               TOPIC_STATUS)
+from eclips_common.wire import WirePublisher, create_wire_subscription, stamp_fields
+from eclips_msgs.msg import DmState, LoopStatus, OpdFrame
 
 from .pca import pca
 from .replay import MODES, TelescopeSource
@@ -56,8 +58,9 @@ PARAMS = [
     Param("speed", 1.0, "series seconds per loop second", min_value=1e-3, max_value=1e3),
     Param("exposure_average", True, "publish the OPD averaged over each frame's exposure"),
     Param("max_frames", 0, "stop publishing after this many frames (0: never)", min_value=0),
-    Param("min_subscribers", 1, "OPD subscribers (WFS, recorder) to wait for before frame 0", min_value=0),
     Param("wait_for_loop", True, "before frame 0, wait until WFS, RTC and DM report their outputs connected"),
+    RECORD_DECIMATION,
+    RECORDED,
 ]
 
 
@@ -69,14 +72,20 @@ class TelescopeNode(LoopNode):
         self._build_source()
         self.frame_index = 0
         self.last_answered = -1
-        self.pub = self.create_publisher(OpdFrame, TOPIC_OPD, LOOP_QOS)
+        self.pub = WirePublisher(self, OpdFrame, TOPIC_OPD, LOOP_QOS)
+        self.add_output(self.pub)
+        self.decimation = self.p["record_decimation"]
+        self.record_pub = WirePublisher(self, OpdFrame, TOPIC_RECORD_OPD, RECORD_QOS) if self.decimation else None
+        if self.record_pub is not None and self.p["recorded"]:
+            self.add_output(self.record_pub)
         self.started = False
         self.peer_states = {}
         self.create_subscription(LoopStatus, TOPIC_STATUS, self.on_status, STATUS_QOS)
         if self.p["timing"] == "lockstep":
             # Only lockstep paces on the answers; in real time a second reader of the
-            # DM frames would only cost the DM and this node a copy each frame.
-            self.create_subscription(DmSurface, TOPIC_DM_SURFACE, self.on_answer, LOOP_QOS)
+            # DM states would only cost the DM and this node a message each frame.
+            create_wire_subscription(self, DmState, TOPIC_DM_STATE, self.on_answer, LOOP_QOS,
+                                     on_error=self.count_rejected)
         # Frame 0 waits until the loop (and the recorder) are connected: frames
         # published before would be lost to them.
         self.timer = self.create_timer(0.05, self.start)
@@ -121,16 +130,14 @@ class TelescopeNode(LoopNode):
         """Publish the frame whose exposure ends at ``exposure_end_s`` (simulated or wall clock)."""
         started = time.perf_counter()
         k = self.frame_index
-        msg = OpdFrame(frame_index=k, grid_size_px=0, pixel_scale_m=self.pixel_scale_m,
-                       pupil_id=self.pupil_id, basis_id=self.basis_id,
-                       exposure_start_s=exposure_end_s - self.period_s,
-                       exposure_s=self.period_s if self.p["exposure_average"] else 0.0)
-        msg.header.stamp = stamp_from_seconds(exposure_end_s)
-        msg.header.frame_id = "pupil"
         opd_m = self.opd_of(k)
-        msg.grid_size_px = opd_m.shape[0]
-        msg.opd_m = to_float64_field(opd_m)
-        self.pub.publish(msg)
+        data = self.pub.publish({
+            **stamp_fields(exposure_end_s), "frame_id": "pupil", "frame_index": k,
+            "grid_size_px": opd_m.shape[0], "pixel_scale_m": self.pixel_scale_m, "pupil_id": self.pupil_id,
+            "basis_id": self.basis_id, "exposure_start_s": exposure_end_s - self.period_s,
+            "exposure_s": self.period_s if self.p["exposure_average"] else 0.0, "opd_m": opd_m})
+        if self.record_pub is not None and k % self.decimation == 0:
+            self.record_pub.publish_bytes(data)
         self.times.mark("exposure_end", k, exposure_end_s)
         self.times.mark("published", k, time.time())
         self.count_processed(k, started)
@@ -153,7 +160,7 @@ class TelescopeNode(LoopNode):
         return self.t0_s + (k + 1) * self.period_s
 
     def start(self) -> None:
-        if self.pub.get_subscription_count() < self.p["min_subscribers"]:
+        if not self.outputs_connected():
             return
         if self.p["wait_for_loop"] and not self._loop_connected():
             return
@@ -172,8 +179,9 @@ class TelescopeNode(LoopNode):
     def on_status(self, msg: LoopStatus) -> None:
         self.peer_states[msg.node_name] = msg.state
 
-    def on_answer(self, msg: DmSurface) -> None:
-        self.last_answered = max(self.last_answered, msg.answers_frame_index)
+    def on_answer(self, state: dict) -> None:
+        self.count_input(TOPIC_DM_STATE, state["state_index"])
+        self.last_answered = max(self.last_answered, state["answers_frame_index"])
         if self.started:
             self.publish_allowed()
 

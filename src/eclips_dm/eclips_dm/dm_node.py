@@ -1,5 +1,10 @@
 """DM node: applies each command a pure delay after the exposure it answers, and holds it.
 
+Each applied command is published as a DmState (the modal command, or the clipped
+actuator strokes), which the WFS turns into OPD with the same DM model; one applied
+command in ``record_decimation`` is also published as a full OPD map (DmSurface)
+for the recorder.
+
 The command answering the exposure that ended at t_e takes effect at
 t_e + delay_frames / rate_hz and is held until the next one (zero-order hold).
 
@@ -14,17 +19,18 @@ from __future__ import annotations
 
 import time
 
-from eclips_common.msgconv import from_float64_field, stamp_from_seconds, to_float64_field
+from eclips_common.msgconv import from_float64_field
 from eclips_common.node import LoopNode, run_node
-from eclips_common.params import (BASIS_FILE, DELAY_FRAMES, GRID_SIZE_PX, NUM_MODES, RATE_HZ, TIMING, Param,
-                                  ParameterError, declare_parameters, load_file)
-from eclips_common.qos import LOOP_QOS, TOPIC_COMMAND, TOPIC_DM_SURFACE
+from eclips_common.params import (BASIS_FILE, DELAY_FRAMES, GRID_SIZE_PX, NUM_ACTUATORS_ACROSS, NUM_MODES,
+                                  RATE_HZ, RECORD_DECIMATION, RECORDED, TIMING, Param, ParameterError,
+                                  declare_parameters, load_file)
+from eclips_common.qos import LOOP_QOS, RECORD_QOS, TOPIC_COMMAND, TOPIC_DM_STATE, TOPIC_RECORD_DM_SURFACE
+from eclips_common.wire import WirePublisher, create_wire_subscription, stamp_fields
 from eclips_disturbance.pca import PcaBasis
-from eclips_disturbance.pupil import make_luvoir_a_pupil
-from eclips_msgs.msg import DmCommand, DmSurface
+from eclips_msgs.msg import DmCommand, DmState, DmSurface
 
-from .dm import DeformableMirror, ModalDm
 from .driver import DmDriver
+from .state import DmShape, make_modal_dm, opd_of_shape, shape_of_command
 
 PARAMS = [
     RATE_HZ,
@@ -33,8 +39,10 @@ PARAMS = [
     GRID_SIZE_PX,
     BASIS_FILE,
     NUM_MODES,
-    Param("num_actuators_across", 64, "actuators across the pupil", min_value=2, max_value=256),
+    NUM_ACTUATORS_ACROSS,
     Param("stroke_m", 1e-6, "surface stroke limit of each actuator [m]", min_value=1e-12, max_value=1e-3),
+    RECORD_DECIMATION,
+    RECORDED,
 ]
 
 
@@ -47,9 +55,15 @@ class DmNode(LoopNode):
         self.period_s = 1.0 / self.p["rate_hz"]
         self.last_answered = -1
         self.last_apply_s = -float("inf")
-        self.pub = self.create_publisher(DmSurface, TOPIC_DM_SURFACE, LOOP_QOS)
-        self.outputs = [self.pub]
-        self.create_subscription(DmCommand, TOPIC_COMMAND, self.on_command, LOOP_QOS)
+        self.state_index = 0
+        self.pub = WirePublisher(self, DmState, TOPIC_DM_STATE, LOOP_QOS)
+        self.add_output(self.pub)
+        self.decimation = self.p["record_decimation"]
+        self.surface_pub = WirePublisher(self, DmSurface, TOPIC_RECORD_DM_SURFACE, RECORD_QOS) if self.decimation else None
+        if self.surface_pub is not None and self.p["recorded"]:
+            self.add_output(self.surface_pub)
+        create_wire_subscription(self, DmCommand, TOPIC_COMMAND, self.on_command, LOOP_QOS,
+                                 on_error=self.count_rejected)
 
     def _build_driver(self) -> tuple[DmDriver, str]:
         p, name = self.p, self.get_name()
@@ -60,58 +74,66 @@ class DmNode(LoopNode):
                                  f"grid_size_px is {n}")
         if p["num_modes"] > basis.num_modes:
             raise ParameterError(name, "num_modes", f"is {p['num_modes']}, the basis has {basis.num_modes}")
-        mirror = DeformableMirror(make_luvoir_a_pupil(n), p["num_actuators_across"], p["stroke_m"])
-        modal = ModalDm(mirror, basis.modes_m[:p["num_modes"]])
+        modal = make_modal_dm(basis.modes_m[:p["num_modes"]], p["num_actuators_across"], p["stroke_m"])
         return DmDriver(modal, p["delay_frames"], 1.0 / p["rate_hz"]), basis.basis_id
 
-    def on_command(self, msg: DmCommand) -> None:
+    def on_command(self, cmd: dict) -> None:
         started = time.perf_counter()
-        self.times.mark("received", msg.answers_frame_index, time.time())
-        if msg.space != DmCommand.MODAL or msg.basis_id != self.basis_id:
-            self.count_rejected(f"command {msg.frame_index}: basis '{msg.basis_id}' space {msg.space}, "
-                                f"expected modal '{self.basis_id}'")
+        answers = cmd["answers_frame_index"]
+        self.times.mark("received", answers, time.time())
+        self.count_input(TOPIC_COMMAND, cmd["frame_index"])
+        if cmd["space"] != DmCommand.MODAL or cmd["basis_id"] != self.basis_id:
+            self.count_rejected(f"command {cmd['frame_index']}: basis '{cmd['basis_id']}' space {cmd['space']}, "
+                                f"expected modal '{self.basis_id}'", kind="foreign")
             return
-        if not msg.safe_state and msg.answers_frame_index <= self.last_answered:
-            self.count_rejected(f"command {msg.frame_index} answers frame {msg.answers_frame_index}, "
-                                f"after one answering frame {self.last_answered} (out of order or duplicate)")
+        if not cmd["safe_state"] and answers <= self.last_answered:
+            self.count_rejected(f"command {cmd['frame_index']} answers frame {answers}, after one answering "
+                                f"frame {self.last_answered} (out of order or duplicate)", kind="order")
             return
         try:
-            values_m = from_float64_field(msg.values_m, (self.driver.num_modes,), name="DmCommand.values_m")
+            values_m = from_float64_field(cmd["values_m"], (self.driver.num_modes,), name="DmCommand.values_m")
         except ValueError as exc:
-            self.count_rejected(f"command {msg.frame_index}: {exc}")
+            self.count_rejected(f"command {cmd['frame_index']}: {exc}", kind="values")
             return
-        self.last_answered = max(self.last_answered, msg.answers_frame_index)
-        opd_m, clipped = self.driver.opd_m(values_m)
-        apply_s = self.driver.apply_time_s(msg.exposure_end_s)
-        self.times.mark("due", msg.answers_frame_index, apply_s)
+        self.last_answered = max(self.last_answered, answers)
+        shape = shape_of_command(self.driver.modal_dm, values_m)
+        apply_s = self.driver.apply_time_s(cmd["exposure_end_s"])
+        self.times.mark("due", answers, apply_s)
         if self.p["timing"] == "lockstep":
-            self.publish_surface(msg, opd_m, clipped, apply_s)
+            self.publish_state(cmd, shape, apply_s)
         else:
             # Never before a command that precedes it (a safe-state command is due at
             # once, the loop command before it 1.5 frames after its exposure).
             apply_s = max(apply_s, self.last_apply_s)
             self.last_apply_s = apply_s
-            self.call_at(apply_s, lambda: self.apply_now(apply_s, msg, opd_m, clipped))
+            self.call_at(apply_s, lambda: self.apply_now(apply_s, cmd, shape))
         # Safe-state commands answer no new frame: the frame accounting counts loop commands.
-        if not msg.safe_state:
-            self.count_processed(msg.answers_frame_index, started)
+        if not cmd["safe_state"]:
+            self.count_processed(answers, started)
 
-    def apply_now(self, apply_s: float, msg: DmCommand, opd_m, clipped: int) -> None:
+    def apply_now(self, apply_s: float, cmd: dict, shape: DmShape) -> None:
         """Apply a command whose time has come (real time), counting it late if it is."""
         now_s = time.time()
-        if now_s - apply_s > 0.5 * self.period_s and not msg.safe_state:
+        if now_s - apply_s > 0.5 * self.period_s and not cmd["safe_state"]:
             self.frames_late += 1
-        self.publish_surface(msg, opd_m, clipped, now_s)
+        self.publish_state(cmd, shape, now_s)
 
-    def publish_surface(self, command: DmCommand, opd_m, clipped: int, applied_s: float) -> None:
-        out = DmSurface(command_frame_index=command.frame_index,
-                        answers_frame_index=command.answers_frame_index, applied_time_s=applied_s,
-                        grid_size_px=opd_m.shape[0], pixel_scale_m=15.0 / opd_m.shape[0],
-                        pupil_id=self.pupil_id, clipped_actuators=clipped)
-        out.header.stamp = stamp_from_seconds(applied_s)
-        out.opd_m = to_float64_field(opd_m)
-        self.pub.publish(out)
-        self.times.mark("applied", command.answers_frame_index, applied_s)
+    def publish_state(self, cmd: dict, shape: DmShape, applied_s: float) -> None:
+        """Publish the shape now held (DmState), and one in ``record_decimation`` as a full map."""
+        stamp = stamp_fields(applied_s)
+        self.pub.publish({
+            **stamp, "state_index": self.state_index, "command_frame_index": cmd["frame_index"],
+            "answers_frame_index": cmd["answers_frame_index"], "applied_time_s": applied_s,
+            "basis_id": self.basis_id, "clipped_actuators": shape.clipped, "modal_m": shape.modal_m,
+            "actuators_m": shape.actuators_m})
+        if self.surface_pub is not None and self.state_index % self.decimation == 0:
+            opd_m = opd_of_shape(self.driver.modal_dm, shape.modal_m, shape.actuators_m)
+            self.surface_pub.publish({
+                **stamp, "command_frame_index": cmd["frame_index"], "answers_frame_index": cmd["answers_frame_index"],
+                "applied_time_s": applied_s, "grid_size_px": opd_m.shape[0], "pixel_scale_m": 15.0 / opd_m.shape[0],
+                "pupil_id": self.pupil_id, "clipped_actuators": shape.clipped, "opd_m": opd_m})
+        self.state_index += 1
+        self.times.mark("applied", cmd["answers_frame_index"], applied_s)
 
 
 def main(args=None):

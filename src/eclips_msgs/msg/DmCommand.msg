@@ -2,8 +2,9 @@
 # the estimate it was computed from and the WFS frame's ground truth travel with it, so that one
 # small message a frame is all the recorder needs at full rate.
 std_msgs/Header header            # stamp: time the RTC issued the command
+uint64 answers_frame_index        # WFS frame this command was computed from (first after the header: the recorder
+                                  # counts frames missing from the record by its jumps)
 uint64 frame_index                # command counter of the RTC
-uint64 answers_frame_index        # WFS frame this command was computed from
 float64 exposure_end_s            # end of the exposure of that frame [s]; the DM applies the command a pure delay later
 string basis_id                   # basis of modal values ("" for actuator space)
 uint8 space                       # MODAL or ACTUATOR

@@ -11,3 +11,6 @@ float64 processing_time_mean_s    # time spent in the callback of the node
 float64 processing_time_max_s
 float64 latency_last_s            # receive time minus the source frame stamp
 string message                    # last warning or error, "" if none
+string[] input_topics             # the loop topics this node takes data from
+uint64[] inputs_lost              # per input topic: messages whose counter was skipped (they never arrived)
+uint64 warnings_repeated          # warnings counted but not logged (one log line per kind and second)

@@ -15,7 +15,9 @@ Faults (``docs/faults.md``, logic in ``safety.py``):
 - ``realtime`` only: a WFS frame older than ``max_frame_age_frames`` at arrival is
   skipped (no command; the DM holds; counted late).
 - When the windowed residual of the controlled modes passes
-  ``divergence_threshold_m``, the RTC opens the loop (``open_loop``): it commands
+  ``divergence_threshold_m`` (judged from ``divergence_grace_frames`` frames
+  after the loop closes: the start-up transient is not a divergence), the RTC
+  opens the loop (``open_loop``): it commands
   the DM flat once and sends nothing more until it is restarted.
 """
 from __future__ import annotations
@@ -25,13 +27,13 @@ import time
 
 import numpy as np
 
-from eclips_common.msgconv import from_float64_field, stamp_from_seconds, to_float64_field
+from eclips_common.msgconv import from_float64_field
 from eclips_common.node import LoopNode, run_node
-from eclips_common.params import (DELAY_FRAMES, NUM_MODES, PIXELS_ACROSS, RATE_HZ, TIMING, Param, ParameterError,
-                                  declare_parameters, load_file)
-from eclips_common.qos import (LOOP_QOS, STATUS_QOS, TOPIC_COMMAND, TOPIC_RECONSTRUCTED, TOPIC_STATUS,
-                               TOPIC_WFS_IMAGE, VECTOR_QOS)
-from eclips_msgs.msg import DmCommand, LoopStatus, ModalVector, WfsFrame
+from eclips_common.params import (DELAY_FRAMES, NUM_MODES, PIXELS_ACROSS, RATE_HZ, RECORDED, TIMING, Param,
+                                  ParameterError, declare_parameters, load_file)
+from eclips_common.qos import LOOP_QOS, STATUS_QOS, TOPIC_COMMAND, TOPIC_STATUS, TOPIC_WFS_IMAGE, VECTOR_QOS
+from eclips_common.wire import WirePublisher, create_wire_subscription, stamp_fields
+from eclips_msgs.msg import DmCommand, LoopStatus, WfsFrame
 from eclips_wfs.calibration import Calibration
 
 from .rtc import ControllerSet, ModalRtc
@@ -60,6 +62,9 @@ PARAMS = [
           "0 = use every frame", min_value=0.0, max_value=1000.0),
     Param("divergence_threshold_m", 1e-9, f"rms of the reconstructed residual of the controlled modes, over "
           f"{DIVERGENCE_WINDOW_FRAMES} frames, that opens the loop [m]", min_value=1e-15, max_value=1.0),
+    Param("divergence_grace_frames", 100, "frames after the loop closes (start, resume) that the divergence "
+          "detector does not judge: the start-up transient", min_value=0, max_value=1_000_000),
+    RECORDED,
 ]
 
 
@@ -77,10 +82,12 @@ class RtcNode(LoopNode):
         self.last_wfs_index = -1
         self.last_command_m = np.zeros(self.rtc.num_modes)
         self.safe_command, self.divergence = self._build_safety()
-        self.cmd_pub = self.create_publisher(DmCommand, TOPIC_COMMAND, VECTOR_QOS)
-        self.res_pub = self.create_publisher(ModalVector, TOPIC_RECONSTRUCTED, VECTOR_QOS)
-        self.outputs = [self.cmd_pub]
-        self.create_subscription(WfsFrame, TOPIC_WFS_IMAGE, self.on_image, LOOP_QOS)
+        self.cmd_pub = WirePublisher(self, DmCommand, TOPIC_COMMAND, VECTOR_QOS)
+        # The DM, and the recorder: the command is the run's record of every frame.
+        self.add_output(self.cmd_pub, 2 if self.p["recorded"] else 1)
+        self.empty = np.zeros(0)
+        create_wire_subscription(self, WfsFrame, TOPIC_WFS_IMAGE, self.on_image, LOOP_QOS,
+                                 on_error=self.count_rejected)
         self.watchdog = None
         # The watchdog runs on the real-time thread (LoopNode.call_at), the frames on
         # the executor's: the lock keeps the loop state whole between the two.
@@ -99,7 +106,7 @@ class RtcNode(LoopNode):
             safe_command = SafeCommand(p["safe_state"], p["bleed_factor_per_frame"])
         except ValueError as exc:
             raise ParameterError(name, "bleed_factor_per_frame", f"refused: {exc}") from exc
-        return safe_command, DivergenceDetector(p["divergence_threshold_m"])
+        return safe_command, DivergenceDetector(p["divergence_threshold_m"], grace_frames=p["divergence_grace_frames"])
 
     def _build_rtc(self) -> ModalRtc:
         p, name = self.p, self.get_name()
@@ -129,59 +136,59 @@ class RtcNode(LoopNode):
             raise ParameterError(name, source, f"refused: {exc}") from exc
         return ModalRtc(calibration, bank)
 
-    def on_image(self, msg: WfsFrame) -> None:
+    def on_image(self, frame: dict) -> None:
         started = time.perf_counter()
         received_s = time.time()
-        self.times.mark("received", msg.frame_index, received_s)
+        self.times.mark("received", frame["frame_index"], received_s)
         with self._lock:
-            self._on_image(msg, started, received_s)
+            self._on_image(frame, started, received_s)
 
-    def _on_image(self, msg: WfsFrame, started: float, received_s: float) -> None:
+    def _on_image(self, frame: dict, started: float, received_s: float) -> None:
+        k = frame["frame_index"]
         if self.state == "waiting":
             # A command sent before the DM is matched is lost: the loop closes once
             # the DM can hear it, so that its first command is the one applied.
-            self.count_rejected(f"WFS frame {msg.frame_index}: command output not matched yet")
+            self.count_rejected(f"WFS frame {k}: command output not matched yet", kind="waiting")
             return
-        if msg.frame_index <= self.last_wfs_index:
-            self.count_rejected(f"WFS frame {msg.frame_index} out of order or duplicate "
-                                f"(last {self.last_wfs_index})")
+        if k <= self.last_wfs_index:
+            self.count_rejected(f"WFS frame {k} out of order or duplicate (last {self.last_wfs_index})", kind="order")
             return
-        age_s = received_s - (msg.exposure_start_s + msg.exposure_s)
+        exposure_end_s = frame["exposure_start_s"] + frame["exposure_s"]
+        age_s = received_s - exposure_end_s
         stale = bool(self.max_frame_age_s) and age_s > self.max_frame_age_s
         try:
-            image_e = from_float64_field(msg.image_e, self.image_shape, name="WfsFrame.image_e")
+            image_e = from_float64_field(frame["image_e"], self.image_shape, name="WfsFrame.image_e")
             estimate_m = None if stale else self.rtc.estimate(image_e)
         except ValueError as exc:
-            self.count_rejected(f"WFS frame {msg.frame_index}: {exc}")
+            self.count_rejected(f"WFS frame {k}: {exc}", kind="values")
             return
         if self.watchdog is not None:
             outage_s = self.watchdog.frame(received_s)
             if outage_s is not None and self.state != OPEN_LOOP:
-                self._resume(msg.frame_index, outage_s)
+                self._resume(k, outage_s)
             if not self._watching:
                 self._watching = True
                 self.call_at(self.watchdog.deadline_s, self._watch)
-        if self.last_wfs_index >= 0:
-            self.frames_lost += msg.frame_index - self.last_wfs_index - 1
-        self.last_wfs_index = msg.frame_index
+        self.frames_lost += self.count_input(TOPIC_WFS_IMAGE, k)
+        self.last_wfs_index = k
         if stale:
-            self._skip_stale(msg.frame_index, age_s)
+            self._skip_stale(k, age_s)
             return
-        stamp = msg.header.stamp if self.p["timing"] == "lockstep" else stamp_from_seconds(time.time())
-        res = ModalVector(frame_index=msg.frame_index, basis_id=self.basis_id,
-                          quantity=ModalVector.RECONSTRUCTED_RESIDUAL)
-        res.header.stamp = stamp
-        res.coefficients_m = to_float64_field(estimate_m)
-        self.res_pub.publish(res)
-        exposure_end_s = msg.exposure_start_s + msg.exposure_s
-        if self.state != OPEN_LOOP:
+        stamp = self.stamp_like(frame)
+        truth = {"estimate_m": estimate_m, "true_residual_m": frame["true_residual_m"],
+                 "true_disturbance_m": frame["true_disturbance_m"]}
+        if self.state == OPEN_LOOP:
+            # Open: the DM stays flat, and every frame is still answered (a lockstep loop
+            # goes on in simulated time) and recorded.
+            self.publish_command(np.zeros(self.rtc.num_modes), exposure_end_s, stamp, safe_state=True, record=truth)
+        else:
             rms_m = self.divergence.update(estimate_m[:self.rtc.num_modes][self.rtc.controlled])
             if rms_m is not None:
-                self._open_loop(msg.frame_index, rms_m, exposure_end_s, stamp)
+                self._open_loop(k, rms_m, exposure_end_s, stamp, truth)
             else:
-                self.publish_command(self.rtc.control(estimate_m), exposure_end_s, stamp)
-                self.times.mark("published", msg.frame_index, time.time())
-        self.count_processed(msg.frame_index, started)
+                self.publish_command(self.rtc.control(estimate_m), exposure_end_s, stamp, record=truth)
+                self.times.mark("published", k, time.time())
+        self.count_processed(k, started)
 
     def _skip_stale(self, frame_index: int, age_s: float) -> None:
         """A frame too old to correct anything: no command, the DM holds.
@@ -192,18 +199,19 @@ class RtcNode(LoopNode):
         RTCs skip frames they are too late for, and so does this one.
         """
         self.frames_late += 1
-        self.last_message = (f"WFS frame {frame_index} skipped: {age_s / self.period_s:.1f} frames old at the RTC "
-                             f"(max_frame_age_frames {self.p['max_frame_age_frames']:g}); the DM holds")
-        self.get_logger().warning(self.last_message, throttle_duration_sec=1.0)
+        self.warn("stale", f"WFS frame {frame_index} skipped: {age_s / self.period_s:.1f} frames old at the RTC "
+                           f"(max_frame_age_frames {self.p['max_frame_age_frames']:g}); the DM holds")
 
-    def publish_command(self, values_m: np.ndarray, exposure_end_s: float, stamp, safe_state: bool = False) -> None:
-        """Send the DM a command answering the last WFS frame (a safe-state one answers it again)."""
-        cmd = DmCommand(frame_index=self.command_index, answers_frame_index=self.last_wfs_index,
-                        exposure_end_s=exposure_end_s, basis_id=self.basis_id, space=DmCommand.MODAL,
-                        safe_state=safe_state)
-        cmd.header.stamp = stamp
-        cmd.values_m = to_float64_field(values_m)
-        self.cmd_pub.publish(cmd)
+    def publish_command(self, values_m: np.ndarray, exposure_end_s: float, stamp: dict, safe_state: bool = False,
+                        record: dict | None = None) -> None:
+        """Send the DM a command answering the last WFS frame (a safe-state one answers it again).
+
+        ``record`` (estimate and ground truth of the frame) travels with a loop command.
+        """
+        self.cmd_pub.publish({
+            **stamp, "frame_index": self.command_index, "answers_frame_index": self.last_wfs_index,
+            "exposure_end_s": exposure_end_s, "basis_id": self.basis_id, "space": DmCommand.MODAL,
+            "values_m": values_m, "safe_state": safe_state, **(record or {})})
         self.last_command_m = values_m
         self.command_index += 1
 
@@ -211,7 +219,7 @@ class RtcNode(LoopNode):
         """A safe-state command that the DM applies at once (real time)."""
         now_s = time.time()
         # The DM applies a command delay_s after the exposure end it answers.
-        self.publish_command(values_m, now_s - self.delay_s, stamp_from_seconds(now_s), safe_state=True)
+        self.publish_command(values_m, now_s - self.delay_s, stamp_fields(now_s), safe_state=True)
 
     def on_status(self, msg: LoopStatus) -> None:
         """At the end of the series no more WFS frames come: that is not a WFS failure."""
@@ -262,8 +270,12 @@ class RtcNode(LoopNode):
         self.get_logger().info(self.last_message)
         self.publish_status()
 
-    def _open_loop(self, frame_index: int, rms_m: float, exposure_end_s: float, stamp) -> None:
-        """Runtime instability: reset the controllers, flatten the DM once, stay open."""
+    def _open_loop(self, frame_index: int, rms_m: float, exposure_end_s: float, stamp: dict, record: dict) -> None:
+        """Runtime instability: reset the controllers, flatten the DM, stay open.
+
+        Every later frame is answered by a flat safe-state command that carries its
+        estimate and ground truth: the record goes on, and in lockstep so does time.
+        """
         self.rtc.reset()
         self.state = OPEN_LOOP
         self.last_message = (f"loop opened at frame {frame_index}: residual {rms_m * 1e12:.1f} pm rms over "
@@ -274,7 +286,7 @@ class RtcNode(LoopNode):
         flat_m = np.zeros(self.rtc.num_modes)
         if self.p["timing"] == "lockstep":
             # Simulated time: the flat command lands when the frame's own command would have.
-            self.publish_command(flat_m, exposure_end_s, stamp, safe_state=True)
+            self.publish_command(flat_m, exposure_end_s, stamp, safe_state=True, record=record)
         else:
             self.publish_safe_command(flat_m)
         self.publish_status()

@@ -147,7 +147,11 @@ class DivergenceDetector:
     The rms of a frame is the root sum of squares of its modal residuals (the
     wavefront rms of the modes, which are orthonormal); the windowed rms is the
     root of the mean square over the last ``window_frames`` frames. Nothing is
-    decided before the window is full.
+    decided before the window is full, nor during the first ``grace_frames``
+    frames after the loop closes (start or :meth:`reset`): while the loop settles
+    from the open-loop residual, and while the first commands of a cold start
+    arrive late, the residual is no sign of an unstable controller. A loop that
+    is unstable still diverges after the grace and is opened then.
 
     Parameters
     ----------
@@ -155,25 +159,33 @@ class DivergenceDetector:
         Windowed rms [m] above which the loop is declared divergent, > 0.
     window_frames : int
         Frames averaged, >= 1.
+    grace_frames : int
+        Frames after closing the loop that are not judged, >= 0.
 
     Raises
     ------
     ValueError
-        For a non-positive threshold or an empty window.
+        For a non-positive threshold, an empty window or a negative grace.
     """
 
-    def __init__(self, threshold_m: float, window_frames: int = DIVERGENCE_WINDOW_FRAMES):
+    def __init__(self, threshold_m: float, window_frames: int = DIVERGENCE_WINDOW_FRAMES,
+                 grace_frames: int = 0):
         if not threshold_m > 0:
             raise ValueError(f"threshold_m must be > 0, got {threshold_m}")
         if window_frames < 1:
             raise ValueError(f"window_frames must be >= 1, got {window_frames}")
+        if grace_frames < 0:
+            raise ValueError(f"grace_frames must be >= 0, got {grace_frames}")
         self.threshold_m = threshold_m
         self.window_frames = window_frames
+        self.grace_frames = grace_frames
         self._squares_m2 = deque(maxlen=window_frames)
+        self._frames_since_close = 0
 
     def reset(self) -> None:
-        """Forget the window (the residuals before a gap say nothing of the loop after it)."""
+        """Forget the window and start a new grace (the loop closes again after a gap)."""
         self._squares_m2.clear()
+        self._frames_since_close = 0
 
     def update(self, residual_m) -> float | None:
         """Add one frame's residual (K,) [m rms].
@@ -183,6 +195,9 @@ class DivergenceDetector:
         float or None
             The windowed rms [m] when it passes the threshold, else None.
         """
+        self._frames_since_close += 1
+        if self._frames_since_close <= self.grace_frames:
+            return None
         self._squares_m2.append(float(np.sum(np.square(residual_m))))
         if len(self._squares_m2) < self.window_frames:
             return None

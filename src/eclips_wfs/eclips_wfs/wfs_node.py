@@ -1,9 +1,11 @@
 """WFS node: telescope OPD minus DM, exposed on the Zernike WFS, with photon and read noise.
 
 Subscribes to the telescope OPD frames (each the mean over its exposure window)
-and to the DM surfaces (each with the time it was applied), and publishes one
-detector image per telescope frame, plus, as ground truth for the analysis, the
-projections of the telescope OPD and of the residual on the control basis.
+and to the DM states (each with the time it was applied; the OPD follows from the
+same DM model as the DM node's, eclips_dm.state), and publishes one detector image
+per telescope frame, carrying as ground truth for the analysis the projections of
+the telescope OPD and of the residual on the control basis. One frame in
+``record_decimation`` also goes to the recorder's topic.
 
 Timing:
 
@@ -21,15 +23,18 @@ import time
 
 import numpy as np
 
-from eclips_common.msgconv import from_float64_field, stamp_from_seconds, to_float64_field
+from eclips_common.msgconv import from_float64_field
 from eclips_common.node import LoopNode, run_node
-from eclips_common.params import (BASIS_FILE, DELAY_FRAMES, GRID_SIZE_PX, PIXELS_ACROSS, RATE_HZ, TIMING, Param,
-                                  ParameterError, declare_parameters, load_file)
-from eclips_common.qos import (LOOP_QOS, TOPIC_DM_SURFACE, TOPIC_OPD, TOPIC_TRUE_DISTURBANCE,
-                               TOPIC_TRUE_RESIDUAL, TOPIC_WFS_IMAGE, VECTOR_QOS)
+from eclips_common.params import (BASIS_FILE, DELAY_FRAMES, GRID_SIZE_PX, NUM_ACTUATORS_ACROSS, NUM_MODES,
+                                  PIXELS_ACROSS, RATE_HZ, RECORD_DECIMATION, RECORDED, TIMING, Param, ParameterError,
+                                  declare_parameters, load_file)
+from eclips_common.qos import (LOOP_QOS, RECORD_QOS, TOPIC_DM_STATE, TOPIC_OPD, TOPIC_RECORD_WFS_IMAGE,
+                               TOPIC_WFS_IMAGE)
+from eclips_common.wire import WirePublisher, create_wire_subscription
 from eclips_disturbance.pca import PcaBasis
 from eclips_disturbance.pupil import make_luvoir_a_pupil
-from eclips_msgs.msg import DmSurface, ModalVector, OpdFrame, WfsFrame
+from eclips_dm.state import make_modal_dm, opd_of_shape
+from eclips_msgs.msg import DmState, OpdFrame, WfsFrame
 
 from .detector import ZwfsDetector
 from .sensor import ExposureModel, last_command_affecting
@@ -49,6 +54,10 @@ PARAMS = [
     Param("read_noise_e", 1.0, "detector read noise [e- rms]", min_value=0.0, max_value=100.0),
     Param("seed", 1, "seed of the photon and read noise", min_value=0),
     BASIS_FILE,
+    NUM_MODES,
+    NUM_ACTUATORS_ACROSS,
+    RECORD_DECIMATION,
+    RECORDED,
 ]
 
 
@@ -67,19 +76,28 @@ class WfsNode(LoopNode):
         detector = ZwfsDetector(fast, p["pixels_across"], read_noise_e=p["read_noise_e"])
         self.exposure = ExposureModel(detector, p["magnitude_v"], self.period_s, p["seed"])
         self.basis = self._load_basis()
-        self.pending: dict[int, OpdFrame] = {}
+        self.dm_model = None
+        if self.basis is not None:
+            if p["num_modes"] > self.basis.num_modes:
+                raise ParameterError(self.get_name(), "num_modes", f"is {p['num_modes']}, the basis has "
+                                     f"{self.basis.num_modes}")
+            self.dm_model = make_modal_dm(self.basis.modes_m[:p["num_modes"]], p["num_actuators_across"])
+        self.pending: dict[int, dict] = {}
         self.next_frame = 0
         self.dm_answered = -1
         self.last_image_window = (-np.inf, -np.inf)
-        self.image_pub = self.create_publisher(WfsFrame, TOPIC_WFS_IMAGE, LOOP_QOS)
-        self.residual_pub = self.create_publisher(ModalVector, TOPIC_TRUE_RESIDUAL, VECTOR_QOS)
-        self.disturbance_pub = self.create_publisher(ModalVector, TOPIC_TRUE_DISTURBANCE, VECTOR_QOS)
-        self.outputs = [self.image_pub]
-        self.create_subscription(OpdFrame, TOPIC_OPD, self.on_opd, LOOP_QOS)
-        self.create_subscription(DmSurface, TOPIC_DM_SURFACE, self.on_dm, LOOP_QOS)
+        self.image_pub = WirePublisher(self, WfsFrame, TOPIC_WFS_IMAGE, LOOP_QOS)
+        self.add_output(self.image_pub)
+        self.decimation = p["record_decimation"]
+        self.record_pub = WirePublisher(self, WfsFrame, TOPIC_RECORD_WFS_IMAGE, RECORD_QOS) if self.decimation else None
+        if self.record_pub is not None and p["recorded"]:
+            self.add_output(self.record_pub)
+        create_wire_subscription(self, OpdFrame, TOPIC_OPD, self.on_opd, LOOP_QOS, on_error=self.count_rejected)
+        create_wire_subscription(self, DmState, TOPIC_DM_STATE, self.on_dm, LOOP_QOS, on_error=self.count_rejected)
 
     def _load_basis(self) -> PcaBasis | None:
-        # Without a basis the node still senses; it only publishes no ground truth.
+        # Without a basis the node still senses the telescope; it publishes no ground
+        # truth and cannot follow a DM (whose states are modal).
         if not self.p["basis_file"]:
             return None
         basis = load_file(self.get_name(), "basis_file", self.p["basis_file"], PcaBasis.load)
@@ -88,33 +106,48 @@ class WfsNode(LoopNode):
                                  f"holds modes of shape {basis.modes_m.shape[1:]}, grid_size_px is {self.dm_shape[0]}")
         return basis
 
-    def on_dm(self, msg: DmSurface) -> None:
-        self.times.mark("dm_received", msg.answers_frame_index, time.time())
-        try:
-            opd_m = from_float64_field(msg.opd_m, self.dm_shape, name="DmSurface.opd_m").copy()
-            self.exposure.dm.add(msg.applied_time_s, opd_m)
-        except ValueError as exc:
-            self.count_rejected(str(exc))
+    def on_dm(self, state: dict) -> None:
+        answers = state["answers_frame_index"]
+        self.times.mark("dm_received", answers, time.time())
+        # A DM state that never arrived leaves its exposures with the previous shape: counted per hop.
+        self.count_input(TOPIC_DM_STATE, state["state_index"])
+        if self.dm_model is None:
+            self.count_rejected("DM state received, but without basis_file the WFS has no DM model", kind="dm")
             return
-        if self.last_image_window[0] <= msg.applied_time_s < self.last_image_window[1]:
+        if state["basis_id"] != self.basis.basis_id:
+            self.count_rejected(f"DM state {state['state_index']} in basis '{state['basis_id']}', expected "
+                                f"'{self.basis.basis_id}'", kind="dm")
+            return
+        try:
+            modal_m = from_float64_field(state["modal_m"], (self.dm_model.num_modes,), name="DmState.modal_m")
+            actuators_m = from_float64_field(state["actuators_m"], name="DmState.actuators_m")
+            opd_m = opd_of_shape(self.dm_model, modal_m, actuators_m)
+            self.exposure.dm.add(state["applied_time_s"], opd_m)
+        except ValueError as exc:
+            self.count_rejected(str(exc), kind="dm")
+            return
+        applied_s = state["applied_time_s"]
+        if self.last_image_window[0] <= applied_s < self.last_image_window[1]:
             self.frames_late += 1
-        self.dm_answered = max(self.dm_answered, msg.answers_frame_index)
+        self.dm_answered = max(self.dm_answered, answers)
         # Exposures only forget the DM states they are past; without exposures (no
         # telescope frames) safe-state surfaces would pile up.
-        self.exposure.dm.discard_before(msg.applied_time_s - DM_HISTORY_S)
+        self.exposure.dm.discard_before(applied_s - DM_HISTORY_S)
         self.process_ready()
 
-    def on_opd(self, msg: OpdFrame) -> None:
-        self.times.mark("received", msg.frame_index, time.time())
-        if msg.frame_index < self.next_frame or msg.frame_index in self.pending:
-            self.count_rejected(f"OPD frame {msg.frame_index} duplicate or out of order "
-                                f"(next expected {self.next_frame})")
+    def on_opd(self, frame: dict) -> None:
+        k = frame["frame_index"]
+        self.times.mark("received", k, time.time())
+        self.count_input(TOPIC_OPD, k)
+        if k < self.next_frame or k in self.pending:
+            self.count_rejected(f"OPD frame {k} duplicate or out of order (next expected {self.next_frame})",
+                                kind="order")
             return
-        if msg.grid_size_px != self.dm_shape[0]:
-            self.count_rejected(f"OPD frame {msg.frame_index} is {msg.grid_size_px} px across, "
-                                f"grid_size_px is {self.dm_shape[0]}")
+        if frame["grid_size_px"] != self.dm_shape[0]:
+            self.count_rejected(f"OPD frame {k} is {frame['grid_size_px']} px across, "
+                                f"grid_size_px is {self.dm_shape[0]}", kind="size")
             return
-        self.pending[msg.frame_index] = msg
+        self.pending[k] = frame
         self.process_ready()
 
     def _ready(self, k: int) -> bool:
@@ -132,36 +165,33 @@ class WfsNode(LoopNode):
             self.expose(self.pending.pop(k))
             self.next_frame = k + 1
 
-    def expose(self, msg: OpdFrame) -> None:
+    def expose(self, frame: dict) -> None:
         started = time.perf_counter()
+        k = frame["frame_index"]
         try:
-            opd_m = from_float64_field(msg.opd_m, self.dm_shape, name="OpdFrame.opd_m")
+            opd_m = from_float64_field(frame["opd_m"], self.dm_shape, name="OpdFrame.opd_m")
         except ValueError as exc:
-            self.count_rejected(f"OPD frame {msg.frame_index}: {exc}")
+            self.count_rejected(f"OPD frame {k}: {exc}", kind="values")
             return
-        start_s = msg.exposure_start_s
-        end_s = start_s + (msg.exposure_s or self.period_s)
-        result = self.exposure.expose(msg.frame_index, opd_m, start_s, end_s)
+        start_s = frame["exposure_start_s"]
+        end_s = start_s + (frame["exposure_s"] or self.period_s)
+        result = self.exposure.expose(k, opd_m, start_s, end_s)
         self.exposure.dm.discard_before(end_s)
         self.last_image_window = (start_s, end_s)
-        stamp = msg.header.stamp if self.p["timing"] == "lockstep" else stamp_from_seconds(time.time())
-        out = WfsFrame(frame_index=msg.frame_index, exposure_start_s=start_s, exposure_s=end_s - start_s,
-                       grid_size_px=self.p["pixels_across"],
-                       pixel_scale_m=msg.pixel_scale_m * self.dm_shape[0] / self.p["pixels_across"],
-                       pupil_id=msg.pupil_id, star_magnitude_v=float(self.p["magnitude_v"]))
-        out.header.stamp = stamp
-        out.image_e = to_float64_field(result.image_e)
-        self.image_pub.publish(out)
-        self.times.mark("published", msg.frame_index, time.time())
+        truths = ((), ())
         if self.basis is not None:
             truths = self.basis.project(np.stack([opd_m, result.residual_opd_m]), remove_mean=False)
-            for pub, quantity, coefficients_m in ((self.disturbance_pub, ModalVector.DISTURBANCE, truths[0]),
-                                                  (self.residual_pub, ModalVector.TRUE_RESIDUAL, truths[1])):
-                vec = ModalVector(frame_index=msg.frame_index, basis_id=self.basis.basis_id, quantity=quantity)
-                vec.header.stamp = stamp
-                vec.coefficients_m = to_float64_field(coefficients_m)
-                pub.publish(vec)
-        self.count_processed(msg.frame_index, started)
+        data = self.image_pub.publish({
+            **self.stamp_like(frame), "frame_index": k, "exposure_start_s": start_s, "exposure_s": end_s - start_s,
+            "grid_size_px": self.p["pixels_across"],
+            "pixel_scale_m": frame["pixel_scale_m"] * self.dm_shape[0] / self.p["pixels_across"],
+            "pupil_id": frame["pupil_id"], "star_magnitude_v": float(self.p["magnitude_v"]),
+            "image_e": result.image_e, "basis_id": self.basis.basis_id if self.basis is not None else "",
+            "true_disturbance_m": truths[0], "true_residual_m": truths[1]})
+        self.times.mark("published", k, time.time())
+        if self.record_pub is not None and k % self.decimation == 0:
+            self.record_pub.publish_bytes(data)
+        self.count_processed(k, started)
 
 
 def main(args=None):

@@ -1,0 +1,226 @@
+"""The loop's hot path on the wire: messages encoded to CDR bytes and decoded from them directly.
+
+rclpy converts a message object to its C struct and back on every publish and
+take; for the loop's messages that costs more than the transport itself once
+the nodes share a process (Fast DDS intra-process delivery: ~20 us a message
+with raw bytes against ~45-60 us with message objects, 4096 doubles, measured
+on these machines). So the loop publishes bytes it encodes itself
+(``Publisher.publish(bytes)``), takes raw bytes (``raw=True`` subscriptions)
+and decodes them with :class:`WireCodec`, whose arrays are zero-copy views of
+the received buffer.
+
+The encoding is CDR (XCDR1, little endian), as rmw_fastrtps writes it: a 4-byte
+encapsulation header, every primitive aligned to its size counted from the end
+of that header, strings as a uint32 length (with the terminating NUL) and the
+bytes, sequences as a uint32 count and the elements. The test suite checks the
+bytes against ``rclpy.serialization.serialize_message`` for every loop type.
+
+Field names are flattened: the top-level ``header`` gives ``stamp_sec``,
+``stamp_nanosec`` and ``frame_id``; other nested fields join their path with
+``_``.
+"""
+from __future__ import annotations
+
+import importlib
+import struct
+
+import numpy as np
+
+_ENCAPSULATION = b"\x00\x01\x00\x00"
+_U32 = struct.Struct("<I")
+_PRIMITIVES = {
+    "boolean": "?", "octet": "B", "uint8": "B", "int8": "b", "char": "B", "uint16": "H", "int16": "h",
+    "uint32": "I", "int32": "i", "uint64": "Q", "int64": "q", "float": "f", "double": "d",
+}
+_SEQUENCES = {"sequence<double>": np.dtype("<f8"), "sequence<float>": np.dtype("<f4")}
+_PRIMITIVE, _STRING, _SEQUENCE = range(3)
+
+
+def _message_class(type_name: str):
+    package, name = type_name.split("/")
+    return getattr(importlib.import_module(f"{package}.msg"), name)
+
+
+def _flatten(msg_type, prefix: str = "") -> list[tuple[str, str]]:
+    fields = []
+    for name, kind in msg_type.get_fields_and_field_types().items():
+        if kind in _PRIMITIVES or kind == "string" or kind in _SEQUENCES:
+            fields.append((prefix + name, kind))
+        elif "/" in kind:
+            nested_prefix = "" if (not prefix and name == "header") else f"{prefix}{name}_"
+            fields.extend(_flatten(_message_class(kind), nested_prefix))
+        else:
+            raise TypeError(f"{msg_type.__name__}.{name}: field type {kind} is not supported on the wire")
+    return fields
+
+
+class WireCodec:
+    """CDR encoder and decoder of one message type.
+
+    Parameters
+    ----------
+    msg_type : type
+        A generated ROS message class (e.g. ``eclips_msgs.msg.WfsFrame``); its
+        fields may be primitives, strings, sequences of float64/float32 and
+        nested messages of those.
+
+    Examples
+    --------
+    >>> codec = WireCodec(WfsFrame)                                  # doctest: +SKIP
+    >>> data = codec.encode({"frame_index": 3, "image_e": image})    # doctest: +SKIP
+    >>> codec.decode(data)["image_e"]                                # doctest: +SKIP
+    """
+
+    def __init__(self, msg_type):
+        self.msg_type = msg_type
+        self.fields = _flatten(msg_type)
+        names = [name for name, _ in self.fields]
+        if len(set(names)) != len(names):
+            raise TypeError(f"{msg_type.__name__}: flattened field names collide: {names}")
+        self._plan = []
+        for name, kind in self.fields:
+            if kind in _PRIMITIVES:
+                packer = struct.Struct("<" + _PRIMITIVES[kind])
+                default = False if kind == "boolean" else (0.0 if kind in ("float", "double") else 0)
+                self._plan.append((_PRIMITIVE, name, packer, packer.size, default))
+            elif kind == "string":
+                self._plan.append((_STRING, name, None, 4, ""))
+            else:
+                dtype = _SEQUENCES[kind]
+                # The count is a uint32 (aligned to 4); the elements align to their own size.
+                self._plan.append((_SEQUENCE, name, dtype, 4, None))
+
+    def encode(self, values: dict) -> bytes:
+        """CDR bytes of a message whose fields are ``values`` (missing ones: zero, '' or empty).
+
+        Raises
+        ------
+        ValueError
+            If a value does not fit its field (unknown name, wrong type or range).
+        """
+        unknown = set(values) - {name for name, _ in self.fields}
+        if unknown:
+            raise ValueError(f"{self.msg_type.__name__}: no field(s) {sorted(unknown)}")
+        parts = [_ENCAPSULATION]
+        offset = 0  # counted from the end of the encapsulation header, as CDR aligns
+        for kind, name, packer, align, default in self._plan:
+            value = values.get(name, default)
+            if kind == _PRIMITIVE:
+                pad = -offset % align
+                try:
+                    parts.append(b"\0" * pad + packer.pack(value))
+                except struct.error as exc:
+                    raise ValueError(f"{self.msg_type.__name__}.{name} = {value!r}: {exc}") from exc
+                offset += pad + align
+            elif kind == _STRING:
+                text = value.encode("utf8")
+                pad = -offset % 4
+                parts.append(b"\0" * pad + _U32.pack(len(text) + 1) + text + b"\0")
+                offset += pad + 4 + len(text) + 1
+            else:
+                array = np.ascontiguousarray(np.zeros(0) if value is None else value, dtype=packer).reshape(-1)
+                pad = -offset % 4
+                parts.append(b"\0" * pad + _U32.pack(array.size))
+                offset += pad + 4
+                if array.size:
+                    pad = -offset % packer.itemsize
+                    if pad:
+                        parts.append(b"\0" * pad)
+                    parts.append(memoryview(array).cast("B"))
+                    offset += pad + array.nbytes
+        return b"".join(parts)
+
+    def decode(self, data) -> dict:
+        """Field values of CDR bytes: numbers, strings, and read-only array views of ``data``.
+
+        Raises
+        ------
+        ValueError
+            If ``data`` is not a complete little-endian CDR message of this type.
+        """
+        name = self.msg_type.__name__
+        if bytes(data[:4]) != _ENCAPSULATION:
+            raise ValueError(f"{name}: not little-endian CDR (encapsulation {bytes(data[:4]).hex()})")
+        view = memoryview(data)[4:]
+        values = {}
+        offset = 0
+        try:
+            for kind, field, packer, align, _ in self._plan:
+                offset += -offset % align
+                if kind == _PRIMITIVE:
+                    values[field] = packer.unpack_from(view, offset)[0]
+                    offset += align
+                elif kind == _STRING:
+                    (length,) = _U32.unpack_from(view, offset)
+                    end = offset + 4 + length
+                    if length < 1 or end > len(view):
+                        raise ValueError(f"string {field} of {length} bytes runs past the message end")
+                    values[field] = bytes(view[offset + 4:end - 1]).decode("utf8")
+                    offset = end
+                else:
+                    (count,) = _U32.unpack_from(view, offset)
+                    offset += 4
+                    if count:
+                        offset += -offset % packer.itemsize
+                    if offset + count * packer.itemsize > len(view):
+                        raise ValueError(f"sequence {field} of {count} values runs past the message end")
+                    values[field] = np.frombuffer(view, dtype=packer, count=count, offset=offset)
+                    offset += count * packer.itemsize
+        except struct.error as exc:
+            raise ValueError(f"{name}: truncated message ({len(view)} bytes): {exc}") from exc
+        return values
+
+
+def stamp_fields(time_s: float) -> dict:
+    """``stamp_sec`` and ``stamp_nanosec`` of a header stamped ``time_s`` (as msgconv.stamp_from_seconds)."""
+    nanoseconds = int(round(time_s * 1e9))
+    return {"stamp_sec": nanoseconds // 1_000_000_000, "stamp_nanosec": nanoseconds % 1_000_000_000}
+
+
+def stamp_seconds(values: dict) -> float:
+    return values["stamp_sec"] + values["stamp_nanosec"] * 1e-9
+
+
+class WirePublisher:
+    """A publisher of pre-encoded messages: ``publish(values)`` encodes once and returns the bytes.
+
+    The bytes can go to a second publisher of the same type as they are
+    (:meth:`publish_bytes`), e.g. one frame in N to a recorder topic.
+    """
+
+    def __init__(self, node, msg_type, topic: str, qos):
+        self.codec = WireCodec(msg_type)
+        self.publisher = node.create_publisher(msg_type, topic, qos)
+
+    def publish(self, values: dict) -> bytes:
+        data = self.codec.encode(values)
+        self.publisher.publish(data)
+        return data
+
+    def publish_bytes(self, data: bytes) -> None:
+        self.publisher.publish(data)
+
+    def get_subscription_count(self) -> int:
+        return self.publisher.get_subscription_count()
+
+
+def create_wire_subscription(node, msg_type, topic: str, callback, qos, on_error=None):
+    """A raw subscription whose ``callback`` gets the decoded field dict of each message.
+
+    A message that does not decode goes to ``on_error(message)`` (the node counts
+    it rejected) instead of raising in the executor.
+    """
+    codec = WireCodec(msg_type)
+
+    def take(data: bytes) -> None:
+        try:
+            values = codec.decode(data)
+        except ValueError as exc:
+            if on_error is None:
+                raise
+            on_error(f"{topic}: {exc}")
+            return
+        callback(values)
+
+    return node.create_subscription(msg_type, topic, take, qos, raw=True)
+
