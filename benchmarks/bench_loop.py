@@ -5,15 +5,18 @@ Run (all of it takes some 40 minutes; see docs/performance.md)::
     ./eclips exec python benchmarks/bench_loop.py
     ./eclips exec python benchmarks/bench_loop.py --quick --configs 32 --rates 100   # smoke run
 
-For every configuration (WFS sampling x loop rate) the full multi-process loop
-(telescope, WFS, RTC, DM, as ``eclips_bringup.loop`` starts them) runs in real
-time with ``time_log_dir`` set, so that every node keeps the wall-clock time of
-each frame's events and writes them when it stops. From those logs
-(``loop_stats``): the latency of every hop and end to end (p50 / p99 / p99.9 /
-max), the jitter of the frame period, lost and late frames; from ``/proc``: the
-CPU of every node over the steady state. Just before each loop run, a bare
-rclpy ping-pong between two processes (``transport_baseline``) measures the raw
-transport of the same payload sizes at the same rate with the same QoS; every
+For every configuration (WFS sampling x loop rate) the whole loop (telescope,
+WFS, RTC, DM, in the processes of ``--deployment``, with the recorder unless
+``--no-record``, as ``eclips_bringup.loop`` starts them) runs in real time with
+``time_log_dir`` set, so that every node keeps the wall-clock time of each
+frame's events and writes them when it stops. From those logs (``loop_stats``):
+the latency of every hop and end to end (p50 / p99 / p99.9 / max), the jitter of
+the frame period, lost and late frames; from the nodes' status: the messages
+each hop never delivered; from ``/proc``: the CPU of every process over the
+steady state. Just before each loop run, a bare rclpy ping-pong
+(``transport_baseline``) measures the raw transport of the same payload sizes
+at the same rate with the same QoS, in the form the deployment uses (raw bytes;
+two nodes of one process for ``composed``, two processes otherwise); every
 transport hop is printed as a ratio to it. Optionally, per WFS sampling, a
 search finds the highest rate the loop holds for ``--max-duration-s`` with no
 lost frame; that rate's run is reported as one more configuration.
@@ -37,6 +40,8 @@ from pathlib import Path
 import loop_stats
 import transport_baseline
 
+#: The deployment the README recommends for real time (docs/performance.md says why).
+RECOMMENDED_DEPLOYMENT = "composed"
 # CPU sampling period: fine enough for a 1 s steady window, negligible load.
 CPU_SAMPLE_S = 0.25
 # Time a node gets to stop (and write its time log) after SIGINT before it is killed.
@@ -82,10 +87,7 @@ class CpuSampler:
             series.append(value if value is not None else (series[-1] if series else 0.0))
 
     def shares(self, start_s: float, end_s: float) -> dict:
-        shares = loop_stats.cpu_shares(self.times_s, self.cpu_s, start_s, end_s)
-        nodes = [shares.get(name) for name in loop_stats.LOOP_NODE_NAMES]
-        shares["loop_total"] = sum(nodes) if all(v is not None for v in nodes) else None
-        return shares
+        return loop_stats.cpu_shares(self.times_s, self.cpu_s, start_s, end_s)
 
 
 def run_loop_once(args, pixels_across: int, rate_hz: float, duration_s: float, run_dir: Path,
@@ -95,22 +97,24 @@ def run_loop_once(args, pixels_across: int, rate_hz: float, duration_s: float, r
     With ``stop_on_loss`` the run stops as soon as a node reports a lost frame
     (a try of the rate search has failed then: the rest would only cost time).
     """
+    from eclips_bringup.loop import deployment_of
     from eclips_bringup.monitor import StatusMonitor
-    from eclips_bringup.nodes import LOOP_NODES
+    from eclips_bringup.nodes import RECORDER
     from eclips_bringup.prepare import RunSpec, prepare_run
     from eclips_bringup.supervisor import Supervisor
     from eclips_common.isolation import isolated_environment
     from eclips_common.timing_log import load_time_log
 
     log_dir = run_dir / "timing"
-    shutil.rmtree(log_dir, ignore_errors=True)
+    # The benchmark's own run folders: each try starts from an empty one.
+    shutil.rmtree(run_dir, ignore_errors=True)
     spec = RunSpec(rate_hz=float(rate_hz), pixels_across=pixels_across, grid_size_px=args.grid_size_px,
                    num_modes=args.num_modes, delay_frames=args.delay_frames, duration_s=duration_s,
-                   timing="realtime", record=False, time_log_dir=str(log_dir.resolve()),
-                   realtime_priority=args.realtime_priority)
+                   timing="realtime", record=args.record, time_log_dir=str(log_dir.resolve()),
+                   realtime_priority=args.realtime_priority, deployment=args.deployment)
     params_file = prepare_run(spec, run_dir, args.bags_dir, args.cache_dir)
     # A node killed at stop writes no time log: on a loaded machine 5 s was seen not to suffice.
-    supervisor = Supervisor(LOOP_NODES, str(params_file), isolated_environment(domain_id),
+    supervisor = Supervisor(deployment_of(str(params_file)), str(params_file), isolated_environment(domain_id),
                             stop_timeout_s=STOP_TIMEOUT_S)
     # finished() follows the frame the DM last answered, not its command count:
     # safe-state commands answer a frame again.
@@ -144,7 +148,9 @@ def run_loop_once(args, pixels_across: int, rate_hz: float, duration_s: float, r
     wall_s = time.monotonic() - started_s
     nodes = {name: {"state": s.state, "processed": s.frames_processed, "rejected": s.frames_rejected,
                     "late": s.frames_late, "lost": s.frames_lost,
-                    "mean_ms": s.processing_time_mean_s * 1e3, "max_ms": s.processing_time_max_s * 1e3}
+                    "mean_ms": s.processing_time_mean_s * 1e3, "max_ms": s.processing_time_max_s * 1e3,
+                    "inputs_lost": dict(zip(s.input_topics, (int(v) for v in s.inputs_lost))),
+                    "warnings_repeated": s.warnings_repeated}
              for name, s in sorted(monitor.latest.items())}
     missing = [name for name in loop_stats.LOOP_NODE_NAMES if not (log_dir / f"{name}.npz").is_file()]
     clean = all(code in (0, -signal.SIGINT) for code in exits.values())
@@ -159,14 +165,17 @@ def run_loop_once(args, pixels_across: int, rate_hz: float, duration_s: float, r
     window = stats["window"]
     if window["start_s"] is not None:
         result["cpu"] = sampler.shares(window["start_s"], window["end_s"])
+        result["cpu"]["processes"] = [name for name in supervisor.processes if name != RECORDER.name]
+        result["cpu"]["loop_total"] = sum(result["cpu"][name] or 0.0 for name in result["cpu"]["processes"])
     return result
 
 
 def payload_sizes(args, pixels_across: int) -> dict:
-    """Doubles carried by each transport hop: OPD and DM surface grid^2, image px^2, command num_modes."""
-    grid = args.grid_size_px
-    return {"opd": grid * grid, "image": pixels_across * pixels_across, "command": args.num_modes,
-            "surface": grid * grid}
+    """Doubles carried by each transport hop: OPD grid^2, image px^2 (and two truth vectors), the command
+    (with the frame's estimate and truth: 4 vectors of num_modes), the DM state (num_modes)."""
+    grid, modes = args.grid_size_px, args.num_modes
+    return {"opd": grid * grid, "image": pixels_across * pixels_across + 2 * modes, "command": 4 * modes,
+            "surface": modes}
 
 
 def attach_baseline(point: dict, baseline: dict, sizes: dict) -> None:
@@ -205,8 +214,10 @@ def measure_baseline(args, pixels_across: int, rate_hz: float, domains: dict, ru
     try:
         return transport_baseline.measure(rate_hz, payload_sizes(args, pixels_across).values(),
                                           args.baseline_duration_s, args.warmup_s,
-                                          isolated_environment(domains["baseline"]), run_dir / "baseline",
-                                          baseline_priorities(args.realtime_priority))
+                                          isolated_environment(domains["baseline"]), run_dir.with_name(
+                                              run_dir.name + "_baseline"),
+                                          baseline_priorities(args.realtime_priority), raw=True,
+                                          intra_process=args.deployment == "composed")
     except RuntimeError as exc:
         print(f"   {exc}: no ratios for this configuration", flush=True)
         return None
@@ -224,7 +235,8 @@ def run_point(args, pixels_across: int, rate_hz: float, duration_s: float, domai
     point["config"] = {"pixels_across": pixels_across, "grid_size_px": args.grid_size_px,
                        "num_modes": args.num_modes, "rate_hz": float(rate_hz), "delay_frames": args.delay_frames,
                        "duration_s": duration_s, "payload_doubles": sizes,
-                       "realtime_priority": args.realtime_priority}
+                       "realtime_priority": args.realtime_priority, "deployment": args.deployment,
+                       "record": args.record}
     point["baseline"], point["ratios"] = None, {}
     if baseline is not None:
         attach_baseline(point, baseline, sizes)
@@ -248,7 +260,8 @@ def format_point(point: dict, title: str) -> str:
     """The readable report of one configuration."""
     c, stats = point["config"], point["stats"]
     lines = [f"== {title}: WFS {c['pixels_across']} px, grid {c['grid_size_px']} px, {c['num_modes']} modes, "
-             f"{c['rate_hz']:g} Hz, delay {c['delay_frames']:g} frames, {c['duration_s']:g} s "
+             f"{c['rate_hz']:g} Hz, delay {c['delay_frames']:g} frames, {c['duration_s']:g} s, deployment "
+             f"{c['deployment']}, recorder {'on' if c['record'] else 'off'} "
              f"(wall {point['wall_s']:.0f} s): {point['outcome']}"]
     if stats is None:
         return "\n".join(lines)
@@ -279,7 +292,9 @@ def format_point(point: dict, title: str) -> str:
             o = b["one_way"]
             parts.append(f"{n} doubles {o['p50_ms']:.3f}/{o['p99_ms']:.3f}/{o['p999_ms']:.3f}/{o['max_ms']:.3f}"
                          + (f" ({b['lost']} lost)" if b["lost"] else ""))
-        lines.append(f"   baseline one way p50/p99/p99.9/max ms (ping-pong, {c['rate_hz']:g} Hz): " + "; ".join(parts))
+        form = "one process" if point["baseline"].get("intra_process") else "two processes"
+        lines.append(f"   baseline one way p50/p99/p99.9/max ms (raw ping-pong, {form}, {c['rate_hz']:g} Hz): "
+                     + "; ".join(parts))
     if jitter["std_ms"] is not None:
         lines.append(f"   frame period: mean {jitter['mean_period_ms']:.4f} ms (nominal {jitter['nominal_period_ms']:.4f}, "
                      f"achieved {jitter['achieved_rate_hz']:.1f} Hz), std {jitter['std_ms']:.3f} ms, "
@@ -291,13 +306,18 @@ def format_point(point: dict, title: str) -> str:
                  f"never reached wfs/rtc/dm: {missing['wfs']}/{missing['rtc']}/{missing['dm']}")
     lines.append("   node counters (processed/late/lost/rejected): " + ", ".join(
         f"{name} {n['processed']}/{n['late']}/{n['lost']}/{n['rejected']}" for name, n in point["nodes"].items()))
+    lines.append("   messages that never arrived, per hop (node <- topic): " + (", ".join(
+        f"{name} <- {topic} {count}" for name, n in point["nodes"].items()
+        for topic, count in n.get("inputs_lost", {}).items()) or "none counted") + "; repeated warnings "
+        + ", ".join(f"{name} {n['warnings_repeated']}" for name, n in point["nodes"].items() if n.get("warnings_repeated")))
     cpu = point["cpu"]
     if cpu and cpu["window_s"]:
-        nodes = ", ".join(f"{name} {100 * cpu[name]:.1f}" for name in loop_stats.LOOP_NODE_NAMES)
-        lines.append(f"   CPU % of one core over {cpu['window_s']:.1f} s: {nodes}; loop total "
-                     f"{100 * cpu['loop_total']:.1f}; harness {100 * cpu['harness']:.1f}; machine busy "
+        processes = ", ".join(f"{name} {100 * (cpu[name] or 0.0):.1f}" for name in cpu["processes"])
+        recorder = f"; recorder {100 * cpu['recorder']:.1f}" if cpu.get("recorder") is not None else ""
+        lines.append(f"   CPU % of one core over {cpu['window_s']:.1f} s, per process: {processes}; loop total "
+                     f"{100 * cpu['loop_total']:.1f}{recorder}; harness {100 * cpu['harness']:.1f}; machine busy "
                      f"{100 * cpu['machine_busy']:.0f} of {100 * os.cpu_count()} "
-                     f"(others {100 * (cpu['machine_busy'] - cpu['loop_total'] - cpu['harness']):.0f}), "
+                     f"(others {100 * (cpu['machine_busy'] - cpu['loop_total'] - (cpu.get('recorder') or 0.0) - cpu['harness']):.0f}), "
                      f"steal {100 * cpu['machine_steal']:.0f}")
     ok, reason = point["sustained"]
     lines.append(f"   sustained (no lost frame, rate held): {'yes' if ok else 'no: ' + reason}")
@@ -305,7 +325,8 @@ def format_point(point: dict, title: str) -> str:
 
 
 def format_summary(points: list, max_rates: dict) -> str:
-    lines = ["== summary: end to end exposure end -> command at DM (ms), frames, CPU of the 4 nodes (% of one core)",
+    lines = ["== summary: end to end exposure end -> command at DM (ms), frames, CPU of the loop's processes "
+             "(% of one core)",
              f"   {'WFS px':>6}{'rate Hz':>9}{'p50':>10}{'p99':>10}{'p99.9':>10}{'max':>10}{'p99 fr':>8}"
              f"{'lost':>6}{'late':>6}{'CPU %':>7}  sustained"]
     for p in points:
@@ -376,6 +397,12 @@ def parse_args(argv=None):
     parser.add_argument("--rates", default="100,1000", help="loop rates [Hz], comma separated")
     parser.add_argument("--grid-size-px", type=int, default=128, help="pupil grid of the OPD and DM surface")
     parser.add_argument("--num-modes", type=int, default=10)
+    parser.add_argument("--deployment", default=RECOMMENDED_DEPLOYMENT,
+                        help="composed, processes, or process groups such as 'telescope,wfs,dm|rtc' "
+                             f"(eclips_bringup.nodes; default {RECOMMENDED_DEPLOYMENT}, the README's choice for "
+                             "real time)")
+    parser.add_argument("--record", action=argparse.BooleanOptionalAction, default=True,
+                        help="run the recorder beside the loop, as a recorded run does")
     parser.add_argument("--realtime-priority", type=int, default=0,
                         help="SCHED_FIFO base priority of the nodes and of the ping-pong "
                              "(eclips_common.realtime; 0: the normal scheduler)")
@@ -422,7 +449,8 @@ def main(argv=None) -> int:
     total = len(args.configs) * len(args.rates)
     scheduler = f"SCHED_FIFO from priority {args.realtime_priority}" if args.realtime_priority else "normal (CFS)"
     print(f"bench_loop: {total} configurations (WFS {args.configs} px x {args.rates} Hz), grid "
-          f"{args.grid_size_px} px, {args.duration_s:g} s each, baseline {args.baseline_duration_s:g} s per size, "
+          f"{args.grid_size_px} px, deployment {args.deployment}, recorder {'on' if args.record else 'off'}, "
+          f"{args.duration_s:g} s each, baseline {args.baseline_duration_s:g} s per size, "
           f"max-rate search {args.max_rate_search}; scheduler {scheduler}; load average {os.getloadavg()[0]:.2f} on "
           f"{os.cpu_count()} cores; writing {args.output}", flush=True)
     done = 0

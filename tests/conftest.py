@@ -47,3 +47,19 @@ def spin_until(ros_context):
     yield spin
     for executor in executors:
         executor.shutdown()
+
+
+@pytest.fixture
+def private_domain():
+    """A ROS domain of the test's own, and an rclpy context on it: (domain_id, context).
+
+    For tests that start node processes on fixed topics: a node another test left
+    subscribed on the session's domain would count as their matched reader.
+    """
+    import rclpy
+    from rclpy.context import Context
+    domain_id = allocate_domain_id()
+    context = Context()
+    rclpy.init(context=context, domain_id=domain_id)
+    yield domain_id, context
+    context.try_shutdown()

@@ -29,6 +29,7 @@ from eclips_common.isolation import allocate_domain_id, isolated_environment
 from eclips_common.msgconv import seconds_from_stamp, to_float64_field
 from eclips_common.params import ParameterError
 from eclips_common.qos import LOOP_QOS, STATUS_QOS, TOPIC_COMMAND, TOPIC_DM_STATE, TOPIC_STATUS
+from eclips_common.wire import WireCodec
 from eclips_msgs.msg import DmCommand, DmState, LoopStatus, WfsFrame
 from eclips_rtc.controllers import ArmaBank
 from eclips_rtc.rtc import ControllerSet
@@ -186,21 +187,21 @@ def test_a_frame_too_old_to_correct_is_skipped_and_the_next_fresh_one_answered(s
     sent = []
     rtc.cmd_pub.publish = sent.append
     rtc.state = "running"
-    image_e = to_float64_field(rtc.rtc.calibration.reference_image)
+    codec = WireCodec(WfsFrame)
     period_s = 1.0 / SMALL["rate_hz"]
 
-    def frame(index: int, age_frames: float) -> WfsFrame:
+    def frame(index: int, age_frames: float) -> dict:
+        """A WFS frame as the RTC takes it: decoded from the bytes the WFS publishes."""
         end_s = time.time() - age_frames * period_s
-        msg = WfsFrame(frame_index=index, exposure_start_s=end_s - period_s, exposure_s=period_s)
-        msg.image_e = image_e
-        return msg
+        return codec.decode(codec.encode({"frame_index": index, "exposure_start_s": end_s - period_s,
+                                          "exposure_s": period_s, "image_e": rtc.rtc.calibration.reference_image}))
     try:
         rtc.on_image(frame(0, age_frames=0.2))
         rtc.on_image(frame(1, age_frames=3.5))
-        assert [c.answers_frame_index for c in sent] == [0]
+        assert [c["answers_frame_index"] for c in sent] == [0]
         assert rtc.frames_late == 1 and "skipped" in rtc.last_message
         rtc.on_image(frame(2, age_frames=0.2))
-        assert [c.answers_frame_index for c in sent] == [0, 2]
+        assert [c["answers_frame_index"] for c in sent] == [0, 2]
         assert (rtc.frames_lost, rtc.frames_rejected) == (0, 0)
     finally:
         rtc.destroy_node()
@@ -469,8 +470,11 @@ def test_runtime_divergence_opens_the_loop_flattens_the_dm_and_stops_commanding(
     assert all(c.answers_frame_index in probe.residuals for c in after)
     before_flat = next(s for s in reversed(probe.surfaces) if s[0] == probe.commands[opened - 1].frame_index)
     assert before_flat[2] > 1e-9   # the loop had grown: nm of DM command (pm when closed)
-    assert wait_for(lambda: any(s[0] == after[-1].frame_index for s in probe.surfaces))
-    assert all(s[2] == 0.0 for s in probe.surfaces if s[0] >= after[0].frame_index)
+    # The DM states of this RTC's commands from the opening on (an earlier RTC's counted higher).
+    assert wait_for(lambda: any(s[:2] == (after[-1].frame_index, after[-1].answers_frame_index)
+                                for s in probe.surfaces))
+    first = max(i for i, s in enumerate(probe.surfaces) if s[:2] == (after[0].frame_index, after[0].answers_frame_index))
+    assert all(s[2] == 0.0 for s in probe.surfaces[first:])
     assert probe.rtc_status[-1].state == "open_loop"
     assert supervisor.failed() == {}
 

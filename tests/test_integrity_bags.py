@@ -37,11 +37,12 @@ def series():
     return residual, disturbance, residual + 0.2e-12
 
 
-def write_command_run(path, *, safe_after=(), finish=True):
+def write_command_run(path, *, safe_after=(), open_from=None, finish=True):
     """A run bag with the RTC's DmCommand as the loop now publishes it.
 
     A safe-state command (empty estimate, its truth set to 1 m so that using it shows)
-    follows each frame in ``safe_after``.
+    follows each frame in ``safe_after``; from frame ``open_from`` on the loop is open:
+    each frame is answered by a flat safe-state command carrying its record.
     """
     recorder = RunRecorder(path, [TopicSpec(COMMAND_TOPIC, DM_COMMAND, qos_from_profile(LOOP_QOS))],
                            custom_data={"eclips.config_yaml": "rtc:\n  ros__parameters:\n    gain: 0.5\n"})
@@ -62,7 +63,8 @@ def write_command_run(path, *, safe_after=(), finish=True):
         counter += 1
 
     for k in range(NUM_FRAMES):
-        offer(k, -estimate[k], estimate[k], residual[k], disturbance[k], False)
+        is_open = open_from is not None and k >= open_from
+        offer(k, np.zeros(NUM_MODES) if is_open else -estimate[k], estimate[k], residual[k], disturbance[k], is_open)
         if k in safe_after:
             ones = np.ones(NUM_MODES)
             offer(k, np.zeros(NUM_MODES), np.zeros(0), ones, ones, True)
@@ -265,6 +267,14 @@ def test_series_come_from_dm_commands_without_the_safe_state_ones(tmp_path):
         np.testing.assert_array_equal(record.coefficients_m, values)
     out = tmp_path / "out"
     assert analyze.main([str(bag), "-o", str(out)]) == 0
+
+
+def test_an_open_loop_keeps_its_record_through_the_flat_commands(tmp_path):
+    run = analyze.load_run(write_command_run(tmp_path / "run", safe_after=(5, 400), open_from=300))
+    residual, _, estimate = series()
+    np.testing.assert_array_equal(run.records["residual"].frame_index, np.arange(NUM_FRAMES))
+    np.testing.assert_array_equal(run.records["residual"].coefficients_m, residual)
+    np.testing.assert_array_equal(run.records["reconstructed"].coefficients_m, estimate)
 
 
 def test_a_bag_with_neither_series_names_both_types(tmp_path, capsys):

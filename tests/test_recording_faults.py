@@ -172,10 +172,11 @@ def _limit_file_size():
     resource.setrlimit(resource.RLIMIT_FSIZE, (FILE_SIZE_LIMIT_BYTES, FILE_SIZE_LIMIT_BYTES))
 
 
-def test_a_full_disk_stops_the_recording_not_the_recorder(ros_context, tmp_path):
+def test_a_full_disk_stops_the_recording_not_the_recorder(private_domain, tmp_path):
+    domain_id, ros_context = private_domain
     command = [executable_path("eclips_analysis", "recorder_node"), "--ros-args", "-p", f"output_dir:={tmp_path}",
                "-p", "run_name:=full", "-p", "flush_interval_s:=0.2"]
-    process = subprocess.Popen(command, env=isolated_environment(int(os.environ["ROS_DOMAIN_ID"])),
+    process = subprocess.Popen(command, env=isolated_environment(domain_id),
                                start_new_session=True, preexec_fn=_limit_file_size)
     bag = tmp_path / "full"
     try:

@@ -185,7 +185,7 @@ def test_core_decimates_from_the_first_message_and_counts_unknown_topics(tmp_pat
 
 
 @pytest.mark.parametrize("msgtype, field", [("ModalVector", "frame_index"), ("OpdFrame", "frame_index"),
-                                            ("WfsFrame", "frame_index"), ("DmCommand", "frame_index"),
+                                            ("WfsFrame", "frame_index"), ("DmCommand", "answers_frame_index"),
                                             ("DmSurface", "command_frame_index"), ("DmState", "state_index")])
 @pytest.mark.parametrize("frame_id", ["", "pupil", "abc"])
 def test_frame_counter_is_read_in_place_from_the_cdr_bytes(msgtype, field, frame_id):

@@ -32,13 +32,14 @@ def read_frames(path, topic):
                 for c, _, raw in reader.messages(connections=conns)]
 
 
-def test_sigkilled_recorder_process_is_recovered(ros_context, tmp_path):
+def test_sigkilled_recorder_process_is_recovered(private_domain, tmp_path):
+    domain_id, ros_context = private_domain
     config = tmp_path / "loop.yaml"
     config.write_text("wfs:\n  ros__parameters:\n    seed: 7\n")
     command = [executable_path("eclips_analysis", "recorder_node"), "--ros-args",
                "-p", f"output_dir:={tmp_path}", "-p", "run_name:=killed",
                "-p", f"config_file:={config}", "-p", "flush_interval_s:=0.2"]
-    env = isolated_environment(int(os.environ["ROS_DOMAIN_ID"]))
+    env = isolated_environment(domain_id)
     process = subprocess.Popen(command, env=env, start_new_session=True)
     bag = tmp_path / "killed"
     try:

@@ -119,10 +119,16 @@ def _modal_vector_series(msg, roles_by_quantity: dict):
            msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec, msg.coefficients_m)
 
 
-def _dm_command_series(msg, _=None):
-    """The series a DmCommand carries for the WFS frame it answers (none in a safe state)."""
-    if msg.safe_state:
-        return  # answers no new frame: its estimate is empty and its truth repeats
+def _dm_command_series(msg, answered: set):
+    """The series a DmCommand carries for the WFS frame it answers, the first time it answers it.
+
+    A loop command carries its frame's record; so does the flat safe-state command
+    that answers each frame once the loop is open. The watchdog's safe-state
+    commands carry none, and repeat the frame they hold.
+    """
+    if msg.answers_frame_index in answered or not len(msg.true_residual_m):
+        return
+    answered.add(msg.answers_frame_index)
     for role, name in DM_COMMAND_FIELDS.items():
         values = getattr(msg, name)
         if len(values):
@@ -265,7 +271,7 @@ def _read_run(path: Path, bag: Path, progress: bool, recovery: RecoveryReport | 
             modal = [c for c in reader.connections if c.msgtype == MODAL_VECTOR]
             raw = {}
             if commands:
-                raw = _collect(reader, commands, _dm_command_series, None, progress, path.name)
+                raw = _collect(reader, commands, _dm_command_series, set(), progress, path.name)
             if "residual" not in raw and modal:
                 constants = reader.typestore.types[MODAL_VECTOR]
                 roles = {getattr(constants, const): role for role, const in ROLES.items()}
@@ -284,7 +290,7 @@ def _read_run(path: Path, bag: Path, progress: bool, recovery: RecoveryReport | 
     if "residual" not in raw:
         quantities = sorted({entry["quantity"] for entry in raw.values()})
         raise NotAnEclipsRun(
-            f"{path}: cannot analyse: no true residual: no {DM_COMMAND} outside a safe state with "
+            f"{path}: cannot analyse: no true residual: no {DM_COMMAND} with "
             f"true_residual_m, no {MODAL_VECTOR} with quantity TRUE_RESIDUAL; series found: "
             f"{quantities or 'none'} on {', '.join(c.topic for c in commands + modal)}")
     # rosbags' unified Reader does not expose custom_data; metadata.yaml is rosbag2's documented format.

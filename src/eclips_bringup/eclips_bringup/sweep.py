@@ -24,7 +24,6 @@ from eclips_analysis.figures import save_figure  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from .loop import run_loop  # noqa: E402
-from .nodes import RECORDED_LOOP  # noqa: E402
 from .prepare import RunSpec, prepare_run  # noqa: E402
 
 PM_PER_M = 1e12
@@ -36,7 +35,7 @@ def run_point(spec: RunSpec, run_dir: Path, bags_dir: Path, cache_dir: Path) -> 
     summary_file = run_dir / "report" / "summary.json"
     if not summary_file.exists():
         params_file = prepare_run(spec, run_dir, bags_dir, cache_dir)
-        status = run_loop(str(params_file), nodes=RECORDED_LOOP)
+        status = run_loop(str(params_file))
         if status != 0:
             raise RuntimeError(f"run {run_dir} failed (exit status {status})")
         if analyze([str(run_dir / "bag"), "--output-dir", str(run_dir / "report")]) != 0:

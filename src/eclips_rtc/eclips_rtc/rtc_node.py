@@ -215,11 +215,11 @@ class RtcNode(LoopNode):
         self.last_command_m = values_m
         self.command_index += 1
 
-    def publish_safe_command(self, values_m: np.ndarray) -> None:
+    def publish_safe_command(self, values_m: np.ndarray, record: dict | None = None) -> None:
         """A safe-state command that the DM applies at once (real time)."""
         now_s = time.time()
         # The DM applies a command delay_s after the exposure end it answers.
-        self.publish_command(values_m, now_s - self.delay_s, stamp_fields(now_s), safe_state=True)
+        self.publish_command(values_m, now_s - self.delay_s, stamp_fields(now_s), safe_state=True, record=record)
 
     def on_status(self, msg: LoopStatus) -> None:
         """At the end of the series no more WFS frames come: that is not a WFS failure."""
@@ -288,7 +288,7 @@ class RtcNode(LoopNode):
             # Simulated time: the flat command lands when the frame's own command would have.
             self.publish_command(flat_m, exposure_end_s, stamp, safe_state=True, record=record)
         else:
-            self.publish_safe_command(flat_m)
+            self.publish_safe_command(flat_m, record)
         self.publish_status()
 
 
