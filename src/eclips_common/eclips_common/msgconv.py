@@ -33,7 +33,10 @@ def from_float64_field(field, shape=None, *, name: str = "array") -> np.ndarray:
         if values.size != expected:
             raise ValueError(f"{name}: expected {expected} values for shape {tuple(shape)}, got {values.size}")
         values = values.reshape(shape)
-    if not np.all(np.isfinite(values)):
+    # One sum instead of an elementwise test: a NaN or an infinity anywhere makes it non-finite.
+    if not math.isfinite(float(np.sum(values))):
+        if np.all(np.isfinite(values)):
+            raise ValueError(f"{name}: values too large to be a physical quantity (their sum overflows)")
         raise ValueError(f"{name}: contains NaN or infinite values")
     return values
 

@@ -37,7 +37,7 @@ from eclips_dm.state import make_modal_dm, opd_of_shape
 from eclips_msgs.msg import DmState, OpdFrame, WfsFrame
 
 from .detector import ZwfsDetector
-from .sensor import ExposureModel, last_command_affecting
+from .sensor import DmHistory, ExposureModel, last_command_affecting
 from .zwfs import DEFAULT_DOT_DIAMETER_LOD, make_zwfs_pair
 
 # DM states kept before the latest one when no exposure consumes them [s].
@@ -82,6 +82,12 @@ class WfsNode(LoopNode):
                 raise ParameterError(self.get_name(), "num_modes", f"is {p['num_modes']}, the basis has "
                                      f"{self.basis.num_modes}")
             self.dm_model = make_modal_dm(self.basis.modes_m[:p["num_modes"]], p["num_actuators_across"])
+            # The truth of the residual is the telescope's projection minus the DM's. The DM's
+            # is linear in its modal command (basis coefficients per mode, (K, num_modes)), and
+            # its exposure mean weights the states as the OPD's does: a history of projections
+            # beside the history of maps costs 40 x 10 a state instead of 40 x 11k a frame.
+            self.dm_modal_truth = self.basis.project(self.dm_model.fitted_opd_m, remove_mean=False).T
+            self.dm_truths = DmHistory(np.zeros(self.basis.num_modes))
         self.pending: dict[int, dict] = {}
         self.next_frame = 0
         self.dm_answered = -1
@@ -122,7 +128,10 @@ class WfsNode(LoopNode):
             modal_m = from_float64_field(state["modal_m"], (self.dm_model.num_modes,), name="DmState.modal_m")
             actuators_m = from_float64_field(state["actuators_m"], name="DmState.actuators_m")
             opd_m = opd_of_shape(self.dm_model, modal_m, actuators_m)
+            truth_m = (self.dm_modal_truth @ modal_m if actuators_m.size == 0
+                       else self.basis.project(opd_m, remove_mean=False))
             self.exposure.dm.add(state["applied_time_s"], opd_m)
+            self.dm_truths.add(state["applied_time_s"], truth_m)
         except ValueError as exc:
             self.count_rejected(str(exc), kind="dm")
             return
@@ -133,6 +142,7 @@ class WfsNode(LoopNode):
         # Exposures only forget the DM states they are past; without exposures (no
         # telescope frames) safe-state surfaces would pile up.
         self.exposure.dm.discard_before(applied_s - DM_HISTORY_S)
+        self.dm_truths.discard_before(applied_s - DM_HISTORY_S)
         self.process_ready()
 
     def on_opd(self, frame: dict) -> None:
@@ -176,11 +186,13 @@ class WfsNode(LoopNode):
         start_s = frame["exposure_start_s"]
         end_s = start_s + (frame["exposure_s"] or self.period_s)
         result = self.exposure.expose(k, opd_m, start_s, end_s)
-        self.exposure.dm.discard_before(end_s)
-        self.last_image_window = (start_s, end_s)
         truths = ((), ())
         if self.basis is not None:
-            truths = self.basis.project(np.stack([opd_m, result.residual_opd_m]), remove_mean=False)
+            disturbance_m = self.basis.project(opd_m, remove_mean=False)
+            truths = (disturbance_m, disturbance_m - self.dm_truths.mean_opd_m(start_s, end_s))
+            self.dm_truths.discard_before(end_s)
+        self.exposure.dm.discard_before(end_s)
+        self.last_image_window = (start_s, end_s)
         data = self.image_pub.publish({
             **self.stamp_like(frame), "frame_index": k, "exposure_start_s": start_s, "exposure_s": end_s - start_s,
             "grid_size_px": self.p["pixels_across"],
