@@ -52,6 +52,9 @@ from .recording import (KEY_CONFIG_YAML, KEY_GAPS, METADATA_FILENAME, RecoveryEr
 DM_COMMAND = "eclips_msgs/msg/DmCommand"
 MODAL_VECTOR = "eclips_msgs/msg/ModalVector"
 LOOP_EVENT = "eclips_msgs/msg/LoopEvent"
+LOOP_STATUS = "eclips_msgs/msg/LoopStatus"
+#: RTC state of an opened loop (eclips_rtc.safety.OPEN_LOOP): the data after it are not a closed loop's.
+OPEN_LOOP = "open_loop"
 #: Roles of the series, by the ModalVector constant naming their quantity.
 ROLES = {"residual": "TRUE_RESIDUAL", "disturbance": "DISTURBANCE",
          "reconstructed": "RECONSTRUCTED_RESIDUAL"}
@@ -103,6 +106,9 @@ class RunData:
     records: dict[str, ModalRecord]
     gaps: list = field(default_factory=list)
     events: list[LoopEvent] = field(default_factory=list)
+    #: What the RTC's statuses in the bag say: ``opened`` (message and ``stamp_ns`` of its first
+    #: ``open_loop`` status, or None), ``frames_skipped`` (its last count; 0 in older bags).
+    rtc: dict = field(default_factory=lambda: {"opened": None, "frames_skipped": 0})
     recovery: RecoveryReport | None = None
     recovery_reason: str = ""
 
@@ -282,6 +288,7 @@ def _read_run(path: Path, bag: Path, progress: bool, recovery: RecoveryReport | 
                 events = sorted((LoopEvent.from_msg(reader.deserialize(data, LOOP_EVENT))
                                  for _, _, data in reader.messages(connections=event_connections)),
                                 key=lambda e: e.stamp_ns)
+            rtc = _rtc_statuses(reader)
     except (AnyReaderError, ReaderError) as error:
         raise NotAnEclipsRun(f"{bag}: rosbags cannot read the bag: {error}") from None
     if not commands and not modal:
@@ -311,7 +318,24 @@ def _read_run(path: Path, bag: Path, progress: bool, recovery: RecoveryReport | 
             coefficients_m=np.stack([r[3] for r in rows]))
     gaps = json.loads(custom_data.get(KEY_GAPS, "[]"))
     return RunData(path=path, name=path.name, custom_data=custom_data, records=records, gaps=gaps,
-                   events=events, recovery=recovery, recovery_reason=recovery_reason)
+                   events=events, rtc=rtc, recovery=recovery, recovery_reason=recovery_reason)
+
+
+def _rtc_statuses(reader) -> dict:
+    """The RTC's first ``open_loop`` status and its last count of skipped frames (see :class:`RunData`)."""
+    rtc = {"opened": None, "frames_skipped": 0}
+    connections = [c for c in reader.connections if c.msgtype == LOOP_STATUS]
+    if not connections:  # no connections at all would mean all of them to rosbags
+        return rtc
+    for _, stamp_ns, data in reader.messages(connections=connections):
+        status = reader.deserialize(data, LOOP_STATUS)
+        if status.node_name != "rtc":
+            continue
+        # Bags from before the field have none.
+        rtc["frames_skipped"] = int(getattr(status, "frames_skipped", 0))
+        if status.state == OPEN_LOOP and rtc["opened"] is None:
+            rtc["opened"] = {"message": status.message, "stamp_ns": int(stamp_ns)}
+    return rtc
 
 
 def frame_rate_hz(record: ModalRecord) -> float:
@@ -687,6 +711,7 @@ def analyze_run(run: RunData, model: ModalContrastModel, model_label: str, *, ra
         "per_mode": {k: np.asarray(v, dtype=float).tolist() for k, v in per_mode.items()},
         "contrast_model": model_label, "contrast_window_s": contrast_window_s,
         "prediction": prediction, "gaps": run.gaps,
+        "loop_opened": run.rtc["opened"], "rtc_frames_skipped": run.rtc["frames_skipped"],
         "recovered": None if run.recovery is None else {
             "messages": run.recovery.message_count, "stopped_by": run.recovery.stopped_by,
             "reason": run.recovery_reason},

@@ -1,10 +1,12 @@
 """Loop events: frame gaps and node liveness as the recorder detects them (ROS-free).
 
-An event says what a recorded run must be read with: frames of a topic that
-never reached the recorder (``FRAME_GAP``), a node whose 1 Hz LoopStatus
-heartbeat stopped (``NODE_SILENT``), that announced its stop (``NODE_STOPPED``)
-or that is heard again, e.g. restarted (``NODE_BACK``), and a bag that could not
-be written (``WRITE_FAILED``). :class:`LoopEvent` mirrors
+An event says what a recorded run must be read with: frames of a topic missing
+from the record (``FRAME_GAP``: lost on the way, or never sent, e.g. frames the
+RTC skipped), a node whose 1 Hz LoopStatus heartbeat stopped (``NODE_SILENT``),
+that announced its stop (``NODE_STOPPED``) or that is heard again, e.g.
+restarted (``NODE_BACK``), and a bag that could not be written (``WRITE_FAILED``);
+others publish ``NODE_DIED`` (the supervisor, when a process exits during the
+run) and ``NODE_STATE`` (the RTC skipping every frame, or opening the loop). :class:`LoopEvent` mirrors
 ``eclips_msgs/msg/LoopEvent``; the recorder node publishes each event on
 ``/eclips/events`` and writes it into its bag. Times are wall-clock receive
 times in ns, the time base of the bag.
@@ -23,6 +25,8 @@ class EventKind(enum.IntEnum):
     NODE_BACK = 2
     NODE_STOPPED = 3
     WRITE_FAILED = 4
+    NODE_DIED = 5
+    NODE_STATE = 6
 
 
 #: LoopStatus ``state`` of a node that stops cleanly (eclips_common.node.run_node).
@@ -102,8 +106,9 @@ class FrameGaps:
         return LoopEvent(EventKind.FRAME_GAP, receive_ns, reporter=self.reporter, topic=topic,
                          first_missing_frame=first, last_missing_frame=end,
                          span_start_ns=last[1], span_end_ns=receive_ns,
-                         message=f"{topic}: frames {first}..{end} ({end - first + 1}) never reached "
-                                 f"the {self.reporter or 'recorder'}")
+                         message=f"{topic}: frames {first}..{end} ({end - first + 1}) missing from the record "
+                                 f"(lost on the way, or never sent: the RTC's frames_skipped counts those it "
+                                 f"skipped)")
 
 
 @dataclass

@@ -6,9 +6,10 @@ received is written: the RTC's commands (which carry each frame's estimate and
 ground truth) at the loop rate, and the full frames that the telescope, WFS and DM
 publish one in ``record_decimation`` on their ``/record`` topics; the bag time of a message is its receive time, as
 ``ros2 bag record`` does. A message that could not be written is counted in
-LoopStatus ``frames_rejected`` and logged; frames that never reached the
-recorder (jumps of the frame counter every loop message carries after its
-header) are counted in ``frames_lost`` and logged. (DDS ``message_lost`` event
+LoopStatus ``frames_rejected`` and logged; frames missing from the record
+(jumps of the frame counter every loop message carries after its header: lost
+on the way, or never sent, as the frames the RTC skips) are counted in
+``frames_lost`` and logged, with the RTC's own count of skipped frames at the end. (DDS ``message_lost`` event
 callbacks are not used: with the EventsExecutor of rclpy 7.1.6 they deadlock in
 ``take_data``, measured here.)
 
@@ -132,6 +133,8 @@ class RecorderNode(LoopNode):
         self.create_timer(p["node_silent_after_s"] / 5, self.check_liveness)
         self.write_failure_reported = False
         self.received = 0
+        #: The RTC's count of the frames it skipped (last status): frames missing from the record but not lost.
+        self.rtc_skipped = 0
         for spec, (_, size) in zip(specs, RECORDED_TOPICS.values()):
             depth = p["large_queue_depth"] if size == "large" else p["small_queue_depth"]
             self.create_subscription(message_class(spec.msgtype), spec.topic,
@@ -168,6 +171,8 @@ class RecorderNode(LoopNode):
             self.emit(gap)
         if topic == TOPIC_STATUS:
             status = deserialize_message(data, LoopStatus)
+            if status.node_name == "rtc":
+                self.rtc_skipped = status.frames_skipped
             event = self.liveness.status(status.node_name, status.state, status.frames_processed, receive_ns)
             if event is not None:
                 # A node that says it stopped has not failed: the end of every run says so.
@@ -224,7 +229,8 @@ class RecorderNode(LoopNode):
         self.recorder.close()
         written = sum(c.written for c in self.recorder.counters.values())
         failed, lost = self.recorder.total_failed, self.recorder.total_lost
-        summary = f"{written} messages written, {failed} failed, {lost} frames never reached the recorder"
+        summary = (f"{written} messages written, {failed} failed, {lost} frames missing from the record "
+                   f"(of which the RTC says it skipped {self.rtc_skipped})")
         if not self.recorder.finished:
             self.get_logger().error(f"bag {self.recorder.path} NOT finished ({self.recorder.write_error}): "
                                     f"{summary}; eclips_analyze recovers its complete chunks")

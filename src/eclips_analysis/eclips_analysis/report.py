@@ -167,6 +167,10 @@ def _run_section(analysis, files: dict) -> str:
              f"Bag `{s['path']}`, basis `{s['basis_id'] or '-'}`, {s['num_modes']} modes, "
              f"{s['rate_hz']:.6g} Hz, {s['duration_s']:.3g} s "
              f"(Welch segments of {s['welch']['nperseg']} frames, {s['welch']['df_hz']:.3g} Hz bins).", ""]
+    if s["loop_opened"]:
+        lines += [f"> **WARNING: the RTC opened the loop during this run** (it diverged): from then on the DM "
+                  f"was held flat and the residual is the open loop's, not the controller's. RTC: "
+                  f"{s['loop_opened']['message']}", ""]
     if s["recovered"]:
         lines += [f"**Recovered bag** (writer killed): {s['recovered']['messages']} messages salvaged "
                   f"from the complete chunks ({s['recovered']['stopped_by']}).", ""]
@@ -179,6 +183,9 @@ def _run_section(analysis, files: dict) -> str:
                   f"not interpolated; frames {spans}{more}), {info['duplicate_frames']} duplicates, "
                   f"{info['frames_in_gaps']} in marked gaps. PSDs: {s['welch']['method']} "
                   f"({s['welch']['segments']} runs, {s['welch']['frames']} frames).", ""]
+    if s["rtc_frames_skipped"]:
+        lines += [f"The RTC skipped {s['rtc_frames_skipped']} frames (too old at arrival: no command, the DM "
+                  f"held); they are missing from the record, the other missing frames were lost.", ""]
     if not s["has_config"]:
         lines += ["The bag holds no run configuration.", ""]
     lines += ["| quantity | value |", "|---|---|",

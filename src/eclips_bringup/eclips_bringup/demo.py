@@ -5,15 +5,14 @@ Sample B of the synthetic LUVOIR-A series (9.9 pm rms), integrator on the first
 WFS, M_V = 0 (a bright star: the regime where the integrator helps), 5 s
 of loop time in lockstep (simulated time, deterministic), the loop's nodes
 composed in one process and the recorder in another (``--deployment``). The
-analysis then reads the run's bag and writes its report.
+analysis then reads the run's bag and writes its report. Each demo gets a new
+folder ``runs/<run name>_<UTC time>`` (``--run-dir``: a new or empty one).
 """
 from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
-
-from .loop import add_run_arguments, run_loop, spec_from_arguments
+from .loop import LOOP_OPENED_STATUS, add_run_arguments, prepare_from_arguments, run_loop
 
 
 def main(argv=None) -> int:
@@ -22,14 +21,17 @@ def main(argv=None) -> int:
     add_run_arguments(parser)
     args = parser.parse_args(argv)
     from eclips_analysis.analyze import main as analyze
-    from .prepare import prepare_run
-    spec = spec_from_arguments(args)
-    run_dir = (args.run_dir or Path("runs") / spec.name()).resolve()
-    params_file = prepare_run(spec, run_dir, args.bags_dir, args.cache_dir)
+    try:
+        params_file = prepare_from_arguments(args)
+    except (ValueError, OSError) as exc:
+        print(f"eclips demo: error: {exc}", file=sys.stderr)
+        return 2
     status = run_loop(str(params_file))
-    if status != 0:
+    # A run whose loop opened is analysed all the same: its report says so at the top.
+    if status not in (0, LOOP_OPENED_STATUS):
         return status
-    return analyze([str(run_dir / "bag"), "--output-dir", str(run_dir / "report")])
+    run_dir = params_file.parent
+    return analyze([str(run_dir / "bag"), "--output-dir", str(run_dir / "report")]) or status
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Collects the LoopStatus telemetry of a running loop, for the run summary."""
+"""Collects the LoopStatus telemetry of a running loop, for the run summary, and announces node deaths."""
 from __future__ import annotations
 
 import threading
@@ -9,20 +9,37 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 
-from eclips_common.qos import STATUS_QOS, TOPIC_STATUS
-from eclips_msgs.msg import LoopStatus
+from eclips_common.qos import LOOP_QOS, STATUS_QOS, TOPIC_EVENTS, TOPIC_STATUS
+from eclips_msgs.msg import LoopEvent, LoopStatus
+
+#: LoopStatus state of an RTC that opened the loop (eclips_rtc.safety.OPEN_LOOP).
+OPEN_LOOP = "open_loop"
 
 
 class StatusMonitor:
-    """Latest LoopStatus per node, gathered by a background executor on its own context."""
+    """Latest LoopStatus per node, gathered by a background executor on its own context.
+
+    Attributes
+    ----------
+    latest : dict
+        The last LoopStatus of each node.
+    opened : LoopStatus or None
+        The first status of the RTC in ``open_loop`` (its message says why): the
+        last status of a stopped RTC says ``stopped``, whatever happened before.
+    died : dict
+        Exit status of each node whose process exited during the run (:meth:`node_died`).
+    """
 
     def __init__(self, env_domain_id: int):
         self.context = Context()
         rclpy.init(context=self.context, domain_id=env_domain_id)
         self.node = Node("eclips_monitor", context=self.context)
         self.latest: dict[str, LoopStatus] = {}
+        self.opened: LoopStatus | None = None
+        self.died: dict[str, int] = {}
         self._dm_progress = (-1, time.monotonic())
         self.node.create_subscription(LoopStatus, TOPIC_STATUS, self._on_status, STATUS_QOS)
+        self._events_pub = self.node.create_publisher(LoopEvent, TOPIC_EVENTS, LOOP_QOS)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self._thread = threading.Thread(target=self.executor.spin, daemon=True)
@@ -30,6 +47,23 @@ class StatusMonitor:
 
     def _on_status(self, msg: LoopStatus) -> None:
         self.latest[msg.node_name] = msg
+        if msg.node_name == "rtc" and msg.state == OPEN_LOOP and self.opened is None:
+            self.opened = msg
+
+    def node_died(self, nodes, process: str, code: int) -> None:
+        """Publish a NODE_DIED event for each of ``nodes`` (process ``process`` exited with ``code``).
+
+        The recorder writes it into the bag: a run that ends sooner than its
+        silence threshold would otherwise leave no sign of the death there.
+        """
+        now_ns = time.time_ns()
+        for name in nodes:
+            self.died[name] = code
+            event = LoopEvent(kind=LoopEvent.NODE_DIED, reporter="eclips_loop", node_name=name,
+                              span_start_ns=now_ns,
+                              message=f"{name}: its process {process} exited with status {code} during the run")
+            event.header.stamp.sec, event.header.stamp.nanosec = divmod(now_ns, 10**9)
+            self._events_pub.publish(event)
 
     def close(self) -> None:
         self.executor.shutdown()
@@ -55,12 +89,18 @@ class StatusMonitor:
         return answered_all or now_s - self._dm_progress[1] > settle_s
 
     def summary(self) -> str:
-        """A table of the frame accounting of every node seen."""
+        """A table of the frame accounting of every node seen (or that died unseen).
+
+        A node whose process died shows ``died(<exit status>)``, not the state of
+        its last status; ``skipped`` counts the frames the RTC left unanswered
+        (too old), ``early`` those that came before its output was matched.
+        """
         lines = [f"{'node':<12}{'state':<12}{'processed':>10}{'rejected':>10}{'late':>8}{'lost':>8}"
-                 f"{'mean ms':>10}{'max ms':>10}"]
-        for name in sorted(self.latest):
-            s = self.latest[name]
-            lines.append(f"{name:<12}{s.state:<12}{s.frames_processed:>10}{s.frames_rejected:>10}"
-                         f"{s.frames_late:>8}{s.frames_lost:>8}{s.processing_time_mean_s * 1e3:>10.3f}"
-                         f"{s.processing_time_max_s * 1e3:>10.3f}")
+                 f"{'skipped':>9}{'early':>7}{'mean ms':>10}{'max ms':>10}"]
+        for name in sorted(set(self.latest) | set(self.died)):
+            s = self.latest.get(name, LoopStatus(node_name=name, state="-"))
+            state = f"died({self.died[name]})" if name in self.died else s.state
+            lines.append(f"{name:<12}{state:<12}{s.frames_processed:>10}{s.frames_rejected:>10}"
+                         f"{s.frames_late:>8}{s.frames_lost:>8}{s.frames_skipped:>9}{s.frames_before_start:>7}"
+                         f"{s.processing_time_mean_s * 1e3:>10.3f}{s.processing_time_max_s * 1e3:>10.3f}")
         return "\n".join(lines)

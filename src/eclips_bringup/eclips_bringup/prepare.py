@@ -7,11 +7,16 @@ with the analytic model fed with the same inputs (eclips_analysis.emulator_model
 and writes into the run folder the ROS 2 parameter file of every node
 (``params.yaml``), the controllers (``controllers.npz``) and the model's
 prediction for the run (``prediction.json``).
+
+A run folder is written once: :func:`prepare_run` refuses a folder that holds a
+run already (its files are the provenance of a finished run), before writing
+anything; :func:`new_run_dir` gives each run a folder of its own.
 """
 from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass
+from datetime import datetime, timezone
 from pathlib import Path
 
 import yaml
@@ -79,8 +84,49 @@ class RunSpec:
         return int(round(self.duration_s * self.rate_hz))
 
     def name(self) -> str:
-        return (f"{self.sample.lower()}_{self.controller}_{self.rate_hz:g}hz_mv{self.magnitude_v:+g}_"
-                f"{self.pixels_across}px_{self.timing}")
+        """The choices that tell runs apart, as a folder name (the replayed bag's name, if one is given)."""
+        source = Path(self.bag_path).name if self.bag_path else self.sample.lower()
+        return (f"{source}_{self.controller}_{self.rate_hz:g}hz_mv{self.magnitude_v:+g}_{self.pixels_across}px_"
+                f"{self.num_modes}modes_delay{self.delay_frames:g}_{self.duration_s:g}s_seed{self.seed}_{self.timing}")
+
+
+#: What a run folder holds once a run was prepared or recorded in it.
+RUN_FILES = ("params.yaml", "controllers.npz", "prediction.json", "bag")
+
+
+def new_run_dir(spec: RunSpec, root: Path = Path("runs")) -> Path:
+    """A new, empty folder ``<root>/<spec.name()>_<UTC time>`` for one run, created (reserved) here.
+
+    The time stamp is to the second; two runs started within one second get
+    ``-2``, ``-3``, ...: creating the folder is what reserves the name.
+    """
+    root.mkdir(parents=True, exist_ok=True)
+    base = f"{spec.name()}_{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}"
+    for attempt in range(1, 1000):
+        path = root / (base if attempt == 1 else f"{base}-{attempt}")
+        try:
+            path.mkdir()
+        except FileExistsError:
+            continue
+        return path
+    raise OSError(f"no free run folder name {base}-N in {root}")
+
+
+def check_new_run_dir(run_dir: Path) -> None:
+    """Refuse a folder that holds a run already.
+
+    Raises
+    ------
+    ValueError
+        Naming the folder and the run files found in it.
+    """
+    found = [name for name in RUN_FILES if (Path(run_dir) / name).exists()]
+    if found:
+        raise ValueError(f"run folder {run_dir} holds a run already ({', '.join(found)}): a finished run's files "
+                         f"are never rewritten; give another --run-dir, or leave it out for a new folder "
+                         f"(runs/<run name>_<UTC time>)")
+    if Path(run_dir).exists() and not Path(run_dir).is_dir():
+        raise ValueError(f"run folder {run_dir} is a file")
 
 
 def calibration_for(basis_file: Path, pixels_across: int, cache_dir: Path) -> Path:
@@ -106,10 +152,17 @@ def prepare_run(spec: RunSpec, run_dir: Path, bags_dir: Path = Path("bags"),
                 cache_dir: Path = Path("runs/cache"), template: Path | None = None) -> Path:
     """Write the run folder for ``spec`` and return its parameter file.
 
-    ``template`` is the parameter file completed with the run's choices (default
-    the installed ``config/loop.yaml``).
+    ``run_dir`` is new or empty. ``template`` is the parameter file completed with
+    the run's choices (default the installed ``config/loop.yaml``).
+
+    Raises
+    ------
+    ValueError
+        If ``run_dir`` holds a run already (:func:`check_new_run_dir`: nothing is
+        written then), or for inputs the run cannot use.
     """
     run_dir, bags_dir, cache_dir = Path(run_dir).resolve(), Path(bags_dir).resolve(), Path(cache_dir).resolve()
+    check_new_run_dir(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     if spec.bag_path:
         bag = Path(spec.bag_path).resolve()

@@ -7,13 +7,20 @@ killed supervisor.
 
 For fault injection a node can be killed (SIGKILL, no clean-up) and started
 again from the same spec while the others keep running.
+
+Each child's stderr passes through the supervisor, line by line, so that the
+last lines of a process that failed can be repeated at the end of the run,
+below whatever the others printed as they stopped.
 """
 from __future__ import annotations
 
 import ctypes
 import signal
 import subprocess
+import sys
+import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 from .nodes import NodeSpec
@@ -55,6 +62,10 @@ class Supervisor:
     stop_timeout_s: float = 5.0
     processes: dict = field(default_factory=dict)
     _started_specs: dict = field(default_factory=dict, init=False, repr=False)
+    _tails: dict = field(default_factory=dict, init=False, repr=False)
+
+    #: Lines of each process's stderr kept for :meth:`last_lines`.
+    TAIL_LINES = 20
 
     def __post_init__(self):
         # One compute thread a node: OpenBLAS's own threads spin while they wait for
@@ -69,11 +80,22 @@ class Supervisor:
     def start_node(self, spec: NodeSpec, params_file: str | None = None) -> subprocess.Popen:
         """Start one process, with ``params_file`` instead of the supervisor's if given."""
         process = subprocess.Popen(spec.command(params_file or self.params_file), env=self.env,
-                                   start_new_session=True,
+                                   start_new_session=True, stderr=subprocess.PIPE,
                                    preexec_fn=_die_with_parent)
         self.processes[spec.name] = process
         self._started_specs[spec.name] = spec
+        tail = self._tails[spec.name] = deque(maxlen=self.TAIL_LINES)
+        threading.Thread(target=_forward, args=(process.stderr, tail), name=f"stderr-{spec.name}",
+                         daemon=True).start()
         return process
+
+    def last_lines(self, name: str) -> list[str]:
+        """The last lines the current process ``name`` wrote to its stderr (up to :data:`TAIL_LINES`)."""
+        return list(self._tails.get(name, ()))
+
+    def nodes_of(self, name: str) -> tuple[str, ...]:
+        """The nodes of process ``name``."""
+        return self._started_specs[name].nodes
 
     def process_name(self, node_name: str) -> str:
         """Name of the process running node ``node_name`` (its own, or its group's)."""
@@ -109,16 +131,22 @@ class Supervisor:
         """Nodes that have exited on their own, with their exit status."""
         return {name: p.returncode for name, p in self.processes.items() if p.poll() is not None}
 
-    def stop(self) -> dict:
-        """Stop every node (SIGINT, then SIGKILL after the timeout); return exit statuses."""
+    def stop(self, quiet: bool = False) -> dict:
+        """Stop every node (SIGINT, then SIGKILL after the timeout); return exit statuses.
+
+        ``quiet`` stops them with SIGTERM: a process still importing (before its
+        node installs its handlers) then ends without the KeyboardInterrupt
+        traceback SIGINT gives, which would bury the message of the node that
+        ended the run; a running node stops cleanly on either.
+        """
         for name in reversed(list(self.processes)):
-            self.stop_node(name)
+            self.stop_node(name, signal.SIGTERM if quiet else signal.SIGINT)
         return {name: p.returncode for name, p in self.processes.items()}
 
-    def stop_node(self, name: str) -> int:
+    def stop_node(self, name: str, signum: int = signal.SIGINT) -> int:
         process = self.processes[name]
         if process.poll() is None:
-            process.send_signal(signal.SIGINT)
+            process.send_signal(signum)
             try:
                 process.wait(self.stop_timeout_s)
             except subprocess.TimeoutExpired:
@@ -138,3 +166,13 @@ class Supervisor:
                 return exited
             time.sleep(poll_s)
         return {}
+
+
+def _forward(stream, tail: deque) -> None:
+    """Copy a child's stderr to ours line by line, keeping the last lines in ``tail``."""
+    for raw in iter(stream.readline, b""):
+        line = raw.decode("utf8", "replace")
+        tail.append(line.rstrip("\n"))
+        sys.stderr.write(line)
+        sys.stderr.flush()
+    stream.close()

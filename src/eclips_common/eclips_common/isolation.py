@@ -3,6 +3,9 @@
 A run (the loop supervisor, or one test session) takes a domain id no other live
 run on this machine holds: it locks ``<tmp>/eclips-domains/<id>.lock`` with
 ``flock`` for its lifetime, so the lock vanishes with the process even on SIGKILL.
+An id chosen by the caller is locked the same way (:func:`lock_domain_id`); the
+lock file names its holder's pid, so that a process that locked an id may hand it
+to a run it starts (a test locks an id, then runs ``eclips_loop --domain-id`` on it).
 
 Its processes use the project's Fast DDS profile (``config/fastdds_loop.xml`` of
 eclips_common: a 2 s participant lease, a 10 ms writer heartbeat; the file says why).
@@ -20,7 +23,8 @@ from ament_index_python.packages import get_package_share_directory
 # Fast DDS derives ports from the domain id; 1..101 stays clear of the default
 # domain 0 and of the ephemeral port range on Linux.
 DOMAIN_IDS = range(1, 102)
-_held = []
+#: Open lock files of the ids this process holds, by id (closing one would release it).
+_held = {}
 
 #: The Fast DDS profile every run uses (why each setting: the file's comments).
 PROFILE_FILENAME = "fastdds_loop.xml"
@@ -37,6 +41,71 @@ def _lock_dir() -> Path:
     return path
 
 
+class DomainInUse(RuntimeError):
+    """A ROS domain id another live run holds."""
+
+
+def _lock(domain_id: int):
+    """The open lock file of ``domain_id``, flocked and naming this process; None if another holds it."""
+    handle = open(_lock_dir() / f"{domain_id}.lock", "a+")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.close()
+        return None
+    handle.truncate(0)
+    handle.write(f"{os.getpid()}\n")
+    handle.flush()
+    _held[domain_id] = handle
+    return handle
+
+
+def _holder(domain_id: int) -> int | None:
+    """Pid written in the lock file of ``domain_id`` by its holder, if readable."""
+    try:
+        return int((_lock_dir() / f"{domain_id}.lock").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _ancestors() -> set[int]:
+    """Pids of this process's parent, its parent, ... (from /proc)."""
+    pids, pid = set(), os.getppid()
+    while pid > 1 and pid not in pids:
+        pids.add(pid)
+        try:
+            status = Path(f"/proc/{pid}/status").read_text()
+        except OSError:
+            break
+        pid = int(next(line.split()[1] for line in status.splitlines() if line.startswith("PPid:")))
+    return pids
+
+
+def lock_domain_id(domain_id: int) -> int:
+    """Lock the ROS domain id the caller chose, as :func:`allocate_domain_id` locks a free one.
+
+    An id this process holds already, or that the process which started it (or
+    one above it) holds, is the run's own: the caller reserved it for this run.
+
+    Raises
+    ------
+    DomainInUse
+        If another live run holds ``domain_id``: two runs on one domain hear each other.
+    ValueError
+        If ``domain_id`` is outside ROS 2's 0..232.
+    """
+    if not 0 <= domain_id <= 232:
+        raise ValueError(f"ROS domain id must be in 0..232, got {domain_id}")
+    if domain_id in _held or _lock(domain_id) is not None:
+        return domain_id
+    holder = _holder(domain_id)
+    if holder is not None and holder in _ancestors():
+        return domain_id
+    raise DomainInUse(f"ROS domain id {domain_id} is in use by another run (pid {holder or 'unknown'}, lock "
+                      f"{_lock_dir() / f'{domain_id}.lock'}): two runs on one domain would hear each other; "
+                      f"choose another --domain-id or leave it out for a free one")
+
+
 def allocate_domain_id(seed: int | None = None) -> int:
     """Lock and return a free ROS domain id, held until this process exits.
 
@@ -45,18 +114,11 @@ def allocate_domain_id(seed: int | None = None) -> int:
     RuntimeError
         If every id in :data:`DOMAIN_IDS` is held by another run.
     """
-    lock_dir = _lock_dir()
     candidates = list(DOMAIN_IDS)
     random.Random(seed if seed is not None else os.getpid()).shuffle(candidates)
     for domain_id in candidates:
-        handle = open(lock_dir / f"{domain_id}.lock", "w")
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            handle.close()
-            continue
-        _held.append(handle)
-        return domain_id
+        if domain_id not in _held and _lock(domain_id) is not None:
+            return domain_id
     raise RuntimeError(f"no free ROS domain id in {DOMAIN_IDS.start}..{DOMAIN_IDS.stop - 1}")
 
 

@@ -4,10 +4,19 @@ Every parameter is declared with a descriptor (description, type, range) so that
 ``ros2 param describe`` documents it and rclpy itself refuses out-of-range values
 from a YAML file at start-up. Constraints that a descriptor cannot express
 (choices, cross-parameter checks) raise :class:`ParameterError` naming the parameter.
+
+rclpy ignores a value given for a parameter the node never declares, so a
+misspelled name (``integrator_gian``) would run with the default unnoticed: a
+node started on a parameter file refuses the names of its own section that it
+does not declare, with the closest declared name (:func:`did_you_mean`).
 """
 from __future__ import annotations
 
+import difflib
+import sys
 from dataclasses import dataclass
+
+import yaml
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.node import Node
@@ -79,7 +88,58 @@ def declare_parameters(node: Node, params: list[Param]) -> dict:
             if p.max_value is not None and value > p.max_value:
                 raise ParameterError(node.get_name(), p.name, f"is {value}, must be <= {p.max_value}")
         values[p.name] = value
+    # A node's module lists every parameter it declares beyond LoopNode's in PARAMS, declared
+    # last: only then is an undeclared name in the file known to be unknown.
+    if params is getattr(sys.modules.get(type(node).__module__), "PARAMS", None):
+        refuse_undeclared(node, file_parameters(node.get_name()))
     return values
+
+
+def did_you_mean(name: str, known) -> str:
+    """``"; did you mean 'x'?"`` for the name of ``known`` closest to a misspelled ``name``, else ``""``."""
+    close = difflib.get_close_matches(name, sorted(known), n=1)
+    return f"; did you mean '{close[0]}'?" if close else ""
+
+
+def parameter_files(argv=None) -> list[str]:
+    """The files given to ``--params-file`` among the ROS arguments of ``argv`` (default ``sys.argv``)."""
+    argv = sys.argv if argv is None else argv
+    ros = argv[argv.index("--ros-args"):] if "--ros-args" in argv else []
+    return [ros[i + 1] for i, argument in enumerate(ros[:-1]) if argument == "--params-file"]
+
+
+def file_parameters(node_name: str, argv=None) -> set[str]:
+    """Names set in the own section of node ``node_name`` (``name`` or ``/name``) of the process's parameter files.
+
+    The ``/**`` section is left out: it holds what some node of the loop
+    declares, not necessarily this one (``eclips_loop`` checks it against all).
+    Unreadable files are rclpy's to refuse (it parsed them before the node was built).
+    """
+    names = set()
+    for path in parameter_files(argv):
+        try:
+            with open(path, encoding="utf8") as handle:
+                sections = yaml.safe_load(handle) or {}
+        except (OSError, yaml.YAMLError):
+            continue
+        for key in (node_name, f"/{node_name}"):
+            names.update((sections.get(key) or {}).get("ros__parameters") or {})
+    return names
+
+
+def refuse_undeclared(node: Node, names) -> None:
+    """Refuse the first of ``names`` that ``node`` does not declare, with the closest it does.
+
+    Raises
+    ------
+    ParameterError
+        Naming the unknown parameter.
+    """
+    unknown = sorted(name for name in names if not node.has_parameter(name))
+    if unknown:
+        declared = node.get_parameters_by_prefix("")
+        raise ParameterError(node.get_name(), unknown[0], f"is not a parameter of {node.get_name()} (rclpy would "
+                             f"ignore it){did_you_mean(unknown[0], declared)}")
 
 
 def load_file(node_name: str, parameter: str, path: str, loader):

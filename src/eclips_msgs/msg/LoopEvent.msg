@@ -1,6 +1,8 @@
-# Something the loop did that its data must be read with: frames that never
-# arrived, a node that fell silent, stopped or came back, a bag that could not
-# be written. Published on /eclips/events by the recorder (and written into its bag).
+# Something the loop did that its data must be read with: frames missing from the
+# record, a node that fell silent, stopped, died or came back, a node state such as
+# an RTC that skips every frame, a bag that could not be written. Published on
+# /eclips/events by the recorder, the supervisor (NODE_DIED) and the RTC (NODE_STATE);
+# the recorder writes them all into its bag.
 std_msgs/Header header            # stamp: time the event was detected (wall clock)
 uint8 kind                        # one of the constants below
 uint8 FRAME_GAP=0
@@ -8,8 +10,10 @@ uint8 NODE_SILENT=1
 uint8 NODE_BACK=2
 uint8 NODE_STOPPED=3
 uint8 WRITE_FAILED=4
+uint8 NODE_DIED=5                 # its process exited during the run (seen by the supervisor; message: exit status)
+uint8 NODE_STATE=6                # the node entered or left a state its data must be read with (message: which, why)
 string reporter                   # node that detected the event
-string node_name                  # NODE_SILENT, NODE_BACK, NODE_STOPPED: the node concerned, else empty
+string node_name                  # NODE_SILENT, NODE_BACK, NODE_STOPPED, NODE_DIED, NODE_STATE: the node concerned, else empty
 string topic                      # FRAME_GAP: the topic with missing frames, else empty
 uint64 first_missing_frame        # FRAME_GAP: first frame index that never arrived
 uint64 last_missing_frame         # FRAME_GAP: last frame index that never arrived

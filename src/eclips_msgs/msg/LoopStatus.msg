@@ -1,11 +1,13 @@
 # Telemetry of one loop node, published at a low rate.
 std_msgs/Header header
 string node_name
-string state                      # e.g. "running", "open_loop", "safe_hold", "stopped"
+string state                      # e.g. "running", "skipping", "open_loop", "safe_hold", "stopped"
 uint64 frames_processed
 uint64 frames_rejected            # NaN/inf, wrong size, wrong basis, out of order, duplicates
 uint64 frames_late                # frames that missed their deadline
 uint64 frames_lost                # frame indices never received
+uint64 frames_skipped             # frames received and deliberately left unanswered (the RTC: too old at arrival)
+uint64 frames_before_start        # frames received before the node's outputs were matched (dropped: the loop was not closed yet)
 uint64 last_frame_index
 float64 processing_time_mean_s    # time spent in the callback of the node
 float64 processing_time_max_s

@@ -13,7 +13,11 @@ Faults (``docs/faults.md``, logic in ``safety.py``):
   every frame; the next WFS frame closes the loop again from the command the DM
   holds. (In lockstep, time stops with the frames: a dead WFS stalls the loop.)
 - ``realtime`` only: a WFS frame older than ``max_frame_age_frames`` at arrival is
-  skipped (no command; the DM holds; counted late).
+  skipped (no command; the DM holds; counted late and skipped), and so is every
+  older frame still queued behind it: the RTC answers the newest one (it catches
+  up at once after a stall instead of going through the backlog frame by frame).
+  After ``wfs_timeout_frames`` skipped in a row the RTC is ``skipping`` (the loop
+  no longer commands), until its next command.
 - When the windowed residual of the controlled modes passes
   ``divergence_threshold_m`` (judged from ``divergence_grace_frames`` frames
   after the loop closes: the start-up transient is not a divergence), the RTC
@@ -31,14 +35,15 @@ from eclips_common.msgconv import from_float64_field
 from eclips_common.node import LoopNode, run_node
 from eclips_common.params import (DELAY_FRAMES, NUM_MODES, PIXELS_ACROSS, RATE_HZ, RECORDED, TIMING, Param,
                                   ParameterError, declare_parameters, load_file)
-from eclips_common.qos import LOOP_QOS, STATUS_QOS, TOPIC_COMMAND, TOPIC_STATUS, TOPIC_WFS_IMAGE, VECTOR_QOS
-from eclips_common.wire import WirePublisher, create_wire_subscription, stamp_fields
-from eclips_msgs.msg import DmCommand, LoopStatus, WfsFrame
+from eclips_common.qos import (LOOP_QOS, STATUS_QOS, TOPIC_COMMAND, TOPIC_EVENTS, TOPIC_STATUS, TOPIC_WFS_IMAGE,
+                               VECTOR_QOS)
+from eclips_common.wire import WireCodec, WirePublisher, create_wire_subscription, stamp_fields
+from eclips_msgs.msg import DmCommand, LoopEvent, LoopStatus, WfsFrame
 from eclips_wfs.calibration import Calibration
 
 from .rtc import ControllerSet, ModalRtc
-from .safety import (DIVERGENCE_WINDOW_FRAMES, OPEN_LOOP, RUNNING, SAFE_STATES, DivergenceDetector, SafeCommand,
-                     WfsWatchdog)
+from .safety import (DIVERGENCE_WINDOW_FRAMES, OPEN_LOOP, RUNNING, SAFE_STATES, SKIPPING, DivergenceDetector,
+                     SafeCommand, WfsWatchdog)
 from .transfer import LoopModel
 
 PARAMS = [
@@ -85,9 +90,14 @@ class RtcNode(LoopNode):
         self.cmd_pub = WirePublisher(self, DmCommand, TOPIC_COMMAND, VECTOR_QOS)
         # The DM, and the recorder: the command is the run's record of every frame.
         self.add_output(self.cmd_pub, 2 if self.p["recorded"] else 1)
+        self.events_pub = self.create_publisher(LoopEvent, TOPIC_EVENTS, LOOP_QOS)
         self.empty = np.zeros(0)
-        create_wire_subscription(self, WfsFrame, TOPIC_WFS_IMAGE, self.on_image, LOOP_QOS,
-                                 on_error=self.count_rejected)
+        self.image_sub = create_wire_subscription(self, WfsFrame, TOPIC_WFS_IMAGE, self.on_image, LOOP_QOS,
+                                                  on_error=self.count_rejected)
+        self._image_codec = WireCodec(WfsFrame)
+        self.frames_skipped = 0
+        self.frames_before_start = 0
+        self._skipped_in_row = 0
         self.watchdog = None
         # The watchdog runs on the real-time thread (LoopNode.call_at), the frames on
         # the executor's: the lock keeps the loop state whole between the two.
@@ -147,8 +157,10 @@ class RtcNode(LoopNode):
         k = frame["frame_index"]
         if self.state == "waiting":
             # A command sent before the DM is matched is lost: the loop closes once
-            # the DM can hear it, so that its first command is the one applied.
-            self.count_rejected(f"WFS frame {k}: command output not matched yet", kind="waiting")
+            # the DM can hear it, so that its first command is the one applied. Such a
+            # frame is no fault of the frame: counted apart from the rejected ones.
+            self.frames_before_start += 1
+            self.warn("waiting", f"WFS frame {k} dropped: command output not matched yet (the loop is not closed)")
             return
         if k <= self.last_wfs_index:
             self.count_rejected(f"WFS frame {k} out of order or duplicate (last {self.last_wfs_index})", kind="order")
@@ -173,7 +185,14 @@ class RtcNode(LoopNode):
         self.last_wfs_index = k
         if stale:
             self._skip_stale(k, age_s)
+            newest = self._newest_queued()
+            if newest is not None:
+                self._on_image(newest, time.perf_counter(), time.time())
             return
+        if self.state == SKIPPING:
+            self._set_state(RUNNING, f"commanding again from WFS frame {k} after {self._skipped_in_row} frames "
+                                     f"skipped", "info")
+        self._skipped_in_row = 0
         stamp = self.stamp_like(frame)
         truth = {"estimate_m": estimate_m, "true_residual_m": frame["true_residual_m"],
                  "true_disturbance_m": frame["true_disturbance_m"]}
@@ -196,11 +215,80 @@ class RtcNode(LoopNode):
         A command computed from it would land frames later than the controllers
         were designed for; after a stall of the machine the queued frames would
         all do so, and that extra delay makes an aggressive loop unstable. Real
-        RTCs skip frames they are too late for, and so does this one.
+        RTCs skip frames they are too late for, and so does this one. Skipped
+        in a row for ``wfs_timeout_frames``, the loop no longer commands: the
+        RTC says so (state ``skipping``) instead of "running".
         """
         self.frames_late += 1
-        self.warn("stale", f"WFS frame {frame_index} skipped: {age_s / self.period_s:.1f} frames old at the RTC "
-                           f"(max_frame_age_frames {self.p['max_frame_age_frames']:g}); the DM holds")
+        self.frames_skipped += 1
+        self._skipped_in_row += 1
+        message = (f"WFS frame {frame_index} skipped: {age_s / self.period_s:.1f} frames old at the RTC "
+                   f"(max_frame_age_frames {self.p['max_frame_age_frames']:g}); the DM holds")
+        if self.state == RUNNING and self._skipped_in_row >= self.p["wfs_timeout_frames"]:
+            self._set_state(SKIPPING, f"{self._skipped_in_row} frames skipped in a row, the loop no longer "
+                                      f"commands: {message}", "warning")
+        else:
+            self.warn("stale", message)
+
+    def _newest_queued(self) -> dict | None:
+        """Take every WFS frame queued behind the current one; return the newest, decoded (None if none).
+
+        After a stall the frames queued meanwhile arrive one callback each, all too
+        old: answering them in turn would keep the RTC behind (every decode and
+        callback costs time the loop needs). The older ones are skipped unread.
+        """
+        newest = None
+        while True:
+            with self.image_sub.handle:
+                taken = self.image_sub.handle.take_message(WfsFrame, True)
+            if taken is None:
+                break
+            if newest is not None:
+                self._skip_queued(newest)
+            newest = taken[0]
+        if newest is None:
+            return None
+        try:
+            return self._image_codec.decode(newest)
+        except ValueError as exc:
+            self.count_rejected(f"{TOPIC_WFS_IMAGE}: {exc}")
+            return None
+
+    def _skip_queued(self, data: bytes) -> None:
+        """A frame taken from the queue behind a newer one: skipped, its counter noted (nothing lost)."""
+        k = self._image_codec.decode(data)["frame_index"]
+        if k > self.last_wfs_index:
+            self.frames_lost += self.count_input(TOPIC_WFS_IMAGE, k)
+            self.last_wfs_index = k
+            self.frames_late += 1
+            self.frames_skipped += 1
+            self._skipped_in_row += 1
+
+    def _set_state(self, state: str, message: str, severity: str) -> None:
+        """Enter ``state``: log it (``severity`` info, warning or error), publish the status at once and a
+        NODE_STATE event (the bag holds it)."""
+        self.state = state
+        self.last_message = message
+        # rclpy refuses two severities from one call site: one call each.
+        if severity == "error":
+            self.get_logger().error(message)
+        elif severity == "warning":
+            self.get_logger().warning(message)
+        else:
+            self.get_logger().info(message)
+        self.publish_status()
+        event = LoopEvent(kind=LoopEvent.NODE_STATE, reporter=self.get_name(), node_name=self.get_name(),
+                          message=f"{self.get_name()}: {state}: {message}")
+        now_ns = time.time_ns()
+        event.header.stamp.sec, event.header.stamp.nanosec = divmod(now_ns, 10**9)
+        event.span_start_ns = now_ns
+        self.events_pub.publish(event)
+
+    def status(self) -> LoopStatus:
+        msg = super().status()
+        msg.frames_skipped = self.frames_skipped
+        msg.frames_before_start = self.frames_before_start
+        return msg
 
     def publish_command(self, values_m: np.ndarray, exposure_end_s: float, stamp: dict, safe_state: bool = False,
                         record: dict | None = None) -> None:
@@ -225,7 +313,7 @@ class RtcNode(LoopNode):
         """At the end of the series no more WFS frames come: that is not a WFS failure."""
         if msg.node_name == "telescope" and msg.state == "finished":
             with self._lock:
-                if self.state == RUNNING:
+                if self.state in (RUNNING, SKIPPING):
                     self._watch_stopped = True
 
     def _watch(self) -> None:
@@ -253,10 +341,10 @@ class RtcNode(LoopNode):
     def _enter_safe_state(self, silence_s: float) -> None:
         self.state = self.safe_command.state
         self.safe_command.start(self.last_command_m)
-        self.last_message = (f"WFS stream stopped: no frame for {silence_s * 1e3:.1f} ms "
-                             f"({silence_s / self.period_s:.2f} frames) after frame {self.last_wfs_index}; "
-                             f"DM in {self.state}")
-        self.get_logger().warning(self.last_message)
+        # Under load the stream "stops" and resumes every few frames: counted, logged once a second.
+        self.warn("wfs_stopped", f"WFS stream stopped: no frame for {silence_s * 1e3:.1f} ms "
+                                 f"({silence_s / self.period_s:.2f} frames) after frame {self.last_wfs_index}; "
+                                 f"DM in {self.state}")
         self.publish_safe_command(self.safe_command.next_m())
         self.publish_status()
 
@@ -264,10 +352,10 @@ class RtcNode(LoopNode):
         """Close the loop again from the command the DM holds after a WFS outage."""
         self.rtc.restart_from(self.last_command_m)
         self.divergence.reset()
-        self.last_message = (f"WFS frames again from frame {frame_index} after {outage_s * 1e3:.1f} ms "
-                             f"(left {self.state}); loop closed from the command the DM holds")
+        left = self.state
         self.state = RUNNING
-        self.get_logger().info(self.last_message)
+        self.warn("wfs_resumed", f"WFS frames again from frame {frame_index} after {outage_s * 1e3:.1f} ms "
+                                 f"(left {left}); loop closed from the command the DM holds")
         self.publish_status()
 
     def _open_loop(self, frame_index: int, rms_m: float, exposure_end_s: float, stamp: dict, record: dict) -> None:
@@ -277,19 +365,16 @@ class RtcNode(LoopNode):
         estimate and ground truth: the record goes on, and in lockstep so does time.
         """
         self.rtc.reset()
-        self.state = OPEN_LOOP
-        self.last_message = (f"loop opened at frame {frame_index}: residual {rms_m * 1e12:.1f} pm rms over "
-                             f"{self.divergence.window_frames} frames passed divergence_threshold_m "
-                             f"({self.divergence.threshold_m * 1e12:.1f} pm); DM commanded flat; restart the "
-                             f"RTC to close it")
-        self.get_logger().error(self.last_message)
         flat_m = np.zeros(self.rtc.num_modes)
         if self.p["timing"] == "lockstep":
             # Simulated time: the flat command lands when the frame's own command would have.
             self.publish_command(flat_m, exposure_end_s, stamp, safe_state=True, record=record)
         else:
             self.publish_safe_command(flat_m, record)
-        self.publish_status()
+        self._set_state(OPEN_LOOP, f"loop opened at frame {frame_index}: residual {rms_m * 1e12:.1f} pm rms over "
+                                   f"{self.divergence.window_frames} frames passed divergence_threshold_m "
+                                   f"({self.divergence.threshold_m * 1e12:.1f} pm); DM commanded flat; restart "
+                                   f"the RTC to close it", "error")
 
 
 def main(args=None):

@@ -21,6 +21,8 @@ RUNNING = "running"
 SAFE_HOLD = "safe_hold"
 SAFE_BLEED = "safe_bleed"
 OPEN_LOOP = "open_loop"
+#: Real time: every recent WFS frame was too old at arrival and skipped; the loop no longer commands.
+SKIPPING = "skipping"
 #: ``safe_state`` parameter value -> the RTC state it puts the loop in.
 SAFE_STATES = {"hold": SAFE_HOLD, "bleed": SAFE_BLEED}
 
