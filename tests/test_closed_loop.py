@@ -72,8 +72,9 @@ def test_lockstep_residuals_agree_with_the_analytic_model(rate_hz, controller, m
 def test_same_seed_gives_bit_identical_residuals(workdir, ros_context):
     spec = spec_for(100.0, "integrator", 5.0, seed=11)
     runs = []
-    for _ in range(2):
-        params_file = prepare_run(spec, workdir / "repeat", bags_dir=workdir / "bags", cache_dir=workdir / "cache")
+    for i in range(2):
+        params_file = prepare_run(spec, workdir / f"repeat{i}", bags_dir=workdir / "bags",
+                                  cache_dir=workdir / "cache")
         _, probe = run_in_process(ros_context, params_file, 150)
         runs.append(probe.arrays()[1][:150])
     np.testing.assert_array_equal(runs[0], runs[1])
