@@ -212,7 +212,8 @@ def test_a_full_disk_stops_the_recording_not_the_recorder(private_domain, tmp_pa
         [failed] = [e for e in events if e.kind == EventKind.WRITE_FAILED]
         assert "File too large" in failed.message and failed.reporter == "recorder"
         process.send_signal(signal.SIGINT)
-        assert process.wait(30) == 0
+        # Stopped cleanly, but its record is incomplete: status 1 (docs/recording.md).
+        assert process.wait(30) == 1
         executor.shutdown()
         node.destroy_node()
     finally:
@@ -380,3 +381,35 @@ def test_run_loop_ends_when_a_loop_node_exits(fake_nodes, monkeypatch, capfd):
     output = "".join(capfd.readouterr())
     assert status == 1 and time.monotonic() - started_s < 30.0, output
     assert "node(s) exited during the run: {'wfs': 1}" in output
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 3 MB tmpfs: a disk that really fills up (ENOSPC), unlike a file size limit."""
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(mount)],
+                                           capture_output=True).returncode:
+        pytest.skip("needs root to mount a tmpfs (CI here is root)")
+    yield mount
+    subprocess.run(["umount", "-l", str(mount)], check=False)
+
+
+def test_a_full_disk_keeps_the_write_error_and_counters_in_run_info(small_disk):
+    spec = TopicSpec(TOPIC_COMMAND, "eclips_msgs/msg/DmCommand", qos_from_profile(LOOP_QOS), counts_frames=True)
+    bag = small_disk / "run"
+    recorder = RunRecorder(bag, [spec], flush_interval_s=0.01).open()
+    values = np.random.default_rng(0).normal(size=(2000, 500))   # 4 kB of noise each: 8 MB for a 3 MB disk
+    for k, row in enumerate(values):
+        recorder.offer(TOPIC_COMMAND, k, serialize_message(
+            m.DmCommand(answers_frame_index=k, frame_index=k, values_m=to_float64_field(row))))
+    recorder.close()
+    assert "No space left" in recorder.write_error
+    info = json.loads((bag / RUN_INFO_FILENAME).read_text())
+    assert "No space left" in info["write_error"] and not info["finalized"]
+    counters = json.loads(info["custom_data"]["eclips.recorder_counters"])[TOPIC_COMMAND]
+    assert counters["received"] == 2000 and counters["failed"] > 0
+    assert not any(p.name.endswith(".tmp") for p in bag.iterdir())
+    # What reached the disk is read back, into a folder elsewhere (the full disk is only read).
+    report = recover_bag(bag, output=small_disk.parent / "recovered")
+    assert 0 < report.messages_by_topic[TOPIC_COMMAND] <= counters["written"]

@@ -143,6 +143,10 @@ class RecorderNode(LoopNode):
                                      raw=True)
         self.get_logger().info(f"recording {len(specs)} topics into {path}")
 
+    def exit_status(self) -> int:
+        """1 when the bag could not be written whole (a full disk): the run's record is incomplete."""
+        return 1 if self.recorder.write_error else 0
+
     def drain(self, executor, idle_s: float = 0.2, limit_s: float = 3.0) -> None:
         """Write what is still queued when the stop comes, until nothing arrives for ``idle_s``.
 

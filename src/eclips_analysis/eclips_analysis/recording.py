@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import contextlib
 import enum
+import errno
 import io
 import json
 import os
@@ -61,6 +62,8 @@ from eclips_disturbance.bags import make_typestore
 from .loop_events import FrameGaps, LoopEvent
 
 RUN_INFO_FILENAME = "run_info.json"
+#: Room kept in run_info.json for its later versions, so that they fit on a full disk.
+RUN_INFO_RESERVE_BYTES = 65536
 METADATA_FILENAME = "metadata.yaml"
 RECOVERED_SUFFIX = ".recovered"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -605,11 +608,35 @@ class RunRecorder:
         return data
 
     def _write_run_info(self) -> None:
+        """Write ``run_info.json`` through a temporary file; on a full disk, over its own blocks.
+
+        The file is padded with RUN_INFO_RESERVE_BYTES of spaces (valid JSON
+        whitespace) when first written: on a disk that filled up since, the new
+        content still fits in place, so the run's counters and its write error
+        reach the disk when nothing else can (a temporary file would get no block).
+        """
         info = {"custom_data": self._final_custom_data(), "finalized": self.finished,
                 "write_error": self.write_error}
+        text = json.dumps(info, indent=1).encode("utf8")
+        final = self.path / RUN_INFO_FILENAME
         tmp = self.path / (RUN_INFO_FILENAME + ".tmp")
-        tmp.write_text(json.dumps(info, indent=1), "utf8")
-        tmp.replace(self.path / RUN_INFO_FILENAME)
+        try:
+            tmp.write_bytes(text + b" " * RUN_INFO_RESERVE_BYTES)
+            tmp.replace(final)
+        except OSError as error:
+            with contextlib.suppress(OSError):
+                tmp.unlink(missing_ok=True)
+            if error.errno not in (errno.ENOSPC, errno.EDQUOT) or not final.is_file():
+                raise
+            with open(final, "r+b") as handle:
+                size = handle.seek(0, os.SEEK_END)
+                if len(text) > size:
+                    raise
+                handle.seek(0)
+                # Spaces over the rest, not a truncation: the reserve stays for the next version.
+                handle.write(text + b" " * (size - len(text)))
+                handle.flush()
+                os.fsync(handle.fileno())
 
 
 # -- integrity and recovery ---------------------------------------------------

@@ -103,6 +103,10 @@ class LoopNode(Node):
     def drain(self, executor) -> None:
         """Called once a stop is requested, before the last status; nothing by default."""
 
+    def exit_status(self) -> int:
+        """Exit status of the node's process after a clean stop: 0, unless the node failed at its job."""
+        return 0
+
     def destroy_node(self):
         if self._scheduler is not None:
             self._scheduler.stop()
@@ -119,8 +123,10 @@ class LoopNode(Node):
         self.frames_rejected += 1
         self.warn(kind, reason)
 
-    def warn(self, kind: str, message: str) -> None:
+    def warn(self, kind: str, message: str) -> bool:
         """Log ``message`` unless a warning of ``kind`` was logged less than a second ago; count it then.
+
+        Returns whether it was logged.
 
         Under overload a warning per frame (each stale frame, each rejected one)
         took a third of the RTC's CPU in logging alone: a repeated warning costs a
@@ -130,9 +136,10 @@ class LoopNode(Node):
         now_s = time.monotonic()
         if now_s - self._warned_s.get(kind, -math.inf) < 1.0:
             self.warnings_repeated += 1
-            return
+            return False
         self._warned_s[kind] = now_s
         self.get_logger().warning(message)
+        return True
 
     def stamp_like(self, source: dict) -> dict:
         """Header stamp of an output answering ``source``: its own in lockstep (simulated time), now in real time."""
@@ -272,4 +279,4 @@ def run_nodes(node_classes, args=None) -> int:
     # that had run a 1 kHz loop (seen in py-spy at exit) and got them killed at stop.
     sys.stdout.flush()
     sys.stderr.flush()
-    os._exit(0)
+    os._exit(max(node.exit_status() for node in nodes))

@@ -269,11 +269,14 @@ class RtcNode(LoopNode):
         NODE_STATE event (the bag holds it)."""
         self.state = state
         self.last_message = message
-        # rclpy refuses two severities from one call site: one call each.
+        # rclpy refuses two severities from one call site: one call each. An overloaded
+        # loop flaps between states every few frames (safe hold, running, skipping):
+        # warnings then go through the per-second throttle, and so do their events.
         if severity == "error":
             self.get_logger().error(message)
         elif severity == "warning":
-            self.get_logger().warning(message)
+            if not self.warn(f"state {state}", message):
+                return
         else:
             self.get_logger().info(message)
         self.publish_status()
