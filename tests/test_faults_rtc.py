@@ -26,7 +26,7 @@ from eclips_bringup.nodes import LOOP_NODES
 from eclips_bringup.prepare import RunSpec, prepare_run
 from eclips_bringup.supervisor import Supervisor
 from eclips_common.isolation import allocate_domain_id, isolated_environment
-from eclips_common.msgconv import seconds_from_stamp, to_float64_field
+from eclips_common.msgconv import seconds_from_stamp
 from eclips_common.params import ParameterError
 from eclips_common.qos import LOOP_QOS, STATUS_QOS, TOPIC_COMMAND, TOPIC_DM_STATE, TOPIC_STATUS
 from eclips_common.wire import WireCodec

@@ -1,6 +1,5 @@
 """A SIGKILLed recorder leaves a bag that recover_bag turns into a readable one."""
 import json
-import os
 import signal
 import subprocess
 import time
@@ -18,7 +17,7 @@ from eclips_bringup.nodes import executable_path
 from eclips_common.isolation import isolated_environment
 from eclips_common.msgconv import to_float64_field
 from eclips_common.qos import LOOP_QOS, TOPIC_COMMAND, VECTOR_QOS
-from eclips_msgs.msg import DmCommand, ModalVector
+from eclips_msgs.msg import DmCommand
 
 MODAL = "eclips_msgs/msg/ModalVector"
 # The ModalVector topics the recorder subscribed to before DmCommand carried the series.

@@ -17,11 +17,11 @@ from eclips_msgs.msg import LoopStatus
 
 from .msgconv import stamp_from_seconds
 from .params import TIMING, Param, ParameterError, declare_parameters
-from .qos import STATUS_QOS, TOPIC_STATUS
+from .qos import RECORD_QOS, STATUS_QOS, TOPIC_STATUS
 from .realtime import REALTIME_PRIORITY, set_process_priority
 from .scheduler import WallClockScheduler
 from .timing_log import FrameTimeLog
-from .wire import stamp_fields
+from .wire import WirePublisher, stamp_fields
 
 TIME_LOG_DIR = Param("time_log_dir", "", "write per-frame event times to <dir>/<node>.npz when the node "
                      "stops ('' = off; for the latency benchmark)")
@@ -68,6 +68,18 @@ class LoopNode(Node):
         """A publisher that must have ``subscribers`` matched readers before the loop starts."""
         if subscribers > 0:
             self.outputs.append((publisher, subscribers))
+
+    def create_record_publisher(self, msg_type, topic: str, decimation: int, recorded: bool):
+        """The publisher of a recorder topic (full frames, one in ``decimation``), or None for 0.
+
+        In a recorded run the loop waits for the recorder on it before frame 0.
+        """
+        if not decimation:
+            return None
+        publisher = WirePublisher(self, msg_type, topic, RECORD_QOS)
+        if recorded:
+            self.add_output(publisher)
+        return publisher
 
     def outputs_connected(self) -> bool:
         return all(pub.get_subscription_count() >= count for pub, count in self.outputs)

@@ -29,7 +29,7 @@ import time
 from eclips_common.node import LoopNode, run_node
 from eclips_common.params import (GRID_SIZE_PX, RATE_HZ, RECORD_DECIMATION, RECORDED, TIMING, Param,
                                   declare_parameters, load_file)
-from eclips_common.qos import (LOOP_QOS, RECORD_QOS, STATUS_QOS, TOPIC_DM_STATE, TOPIC_OPD, TOPIC_RECORD_OPD,
+from eclips_common.qos import (LOOP_QOS, STATUS_QOS, TOPIC_DM_STATE, TOPIC_OPD, TOPIC_RECORD_OPD,
                                TOPIC_STATUS)
 from eclips_common.wire import WirePublisher, create_wire_subscription, stamp_fields
 from eclips_msgs.msg import DmState, LoopStatus, OpdFrame
@@ -75,9 +75,8 @@ class TelescopeNode(LoopNode):
         self.pub = WirePublisher(self, OpdFrame, TOPIC_OPD, LOOP_QOS)
         self.add_output(self.pub)
         self.decimation = self.p["record_decimation"]
-        self.record_pub = WirePublisher(self, OpdFrame, TOPIC_RECORD_OPD, RECORD_QOS) if self.decimation else None
-        if self.record_pub is not None and self.p["recorded"]:
-            self.add_output(self.record_pub)
+        self.record_pub = self.create_record_publisher(OpdFrame, TOPIC_RECORD_OPD, self.decimation,
+                                                       self.p["recorded"])
         self.started = False
         self.peer_states = {}
         self.create_subscription(LoopStatus, TOPIC_STATUS, self.on_status, STATUS_QOS)

@@ -24,7 +24,7 @@ from eclips_common.node import LoopNode, run_node
 from eclips_common.params import (BASIS_FILE, DELAY_FRAMES, GRID_SIZE_PX, NUM_ACTUATORS_ACROSS, NUM_MODES,
                                   RATE_HZ, RECORD_DECIMATION, RECORDED, TIMING, Param, ParameterError,
                                   declare_parameters, load_file)
-from eclips_common.qos import LOOP_QOS, RECORD_QOS, TOPIC_COMMAND, TOPIC_DM_STATE, TOPIC_RECORD_DM_SURFACE
+from eclips_common.qos import LOOP_QOS, TOPIC_COMMAND, TOPIC_DM_STATE, TOPIC_RECORD_DM_SURFACE
 from eclips_common.wire import WirePublisher, create_wire_subscription, stamp_fields
 from eclips_disturbance.pca import PcaBasis
 from eclips_msgs.msg import DmCommand, DmState, DmSurface
@@ -59,9 +59,8 @@ class DmNode(LoopNode):
         self.pub = WirePublisher(self, DmState, TOPIC_DM_STATE, LOOP_QOS)
         self.add_output(self.pub)
         self.decimation = self.p["record_decimation"]
-        self.surface_pub = WirePublisher(self, DmSurface, TOPIC_RECORD_DM_SURFACE, RECORD_QOS) if self.decimation else None
-        if self.surface_pub is not None and self.p["recorded"]:
-            self.add_output(self.surface_pub)
+        self.surface_pub = self.create_record_publisher(DmSurface, TOPIC_RECORD_DM_SURFACE, self.decimation,
+                                                        self.p["recorded"])
         create_wire_subscription(self, DmCommand, TOPIC_COMMAND, self.on_command, LOOP_QOS,
                                  on_error=self.count_rejected)
 

@@ -28,7 +28,7 @@ from eclips_common.node import LoopNode, run_node
 from eclips_common.params import (BASIS_FILE, DELAY_FRAMES, GRID_SIZE_PX, NUM_ACTUATORS_ACROSS, NUM_MODES,
                                   PIXELS_ACROSS, RATE_HZ, RECORD_DECIMATION, RECORDED, TIMING, Param, ParameterError,
                                   declare_parameters, load_file)
-from eclips_common.qos import (LOOP_QOS, RECORD_QOS, TOPIC_DM_STATE, TOPIC_OPD, TOPIC_RECORD_WFS_IMAGE,
+from eclips_common.qos import (LOOP_QOS, TOPIC_DM_STATE, TOPIC_OPD, TOPIC_RECORD_WFS_IMAGE,
                                TOPIC_WFS_IMAGE)
 from eclips_common.wire import WirePublisher, create_wire_subscription
 from eclips_disturbance.pca import PcaBasis
@@ -95,9 +95,8 @@ class WfsNode(LoopNode):
         self.image_pub = WirePublisher(self, WfsFrame, TOPIC_WFS_IMAGE, LOOP_QOS)
         self.add_output(self.image_pub)
         self.decimation = p["record_decimation"]
-        self.record_pub = WirePublisher(self, WfsFrame, TOPIC_RECORD_WFS_IMAGE, RECORD_QOS) if self.decimation else None
-        if self.record_pub is not None and p["recorded"]:
-            self.add_output(self.record_pub)
+        self.record_pub = self.create_record_publisher(WfsFrame, TOPIC_RECORD_WFS_IMAGE, self.decimation,
+                                                       p["recorded"])
         create_wire_subscription(self, OpdFrame, TOPIC_OPD, self.on_opd, LOOP_QOS, on_error=self.count_rejected)
         create_wire_subscription(self, DmState, TOPIC_DM_STATE, self.on_dm, LOOP_QOS, on_error=self.count_rejected)
 
