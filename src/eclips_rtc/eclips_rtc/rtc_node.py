@@ -91,7 +91,6 @@ class RtcNode(LoopNode):
         # The DM, and the recorder: the command is the run's record of every frame.
         self.add_output(self.cmd_pub, 2 if self.p["recorded"] else 1)
         self.events_pub = self.create_publisher(LoopEvent, TOPIC_EVENTS, LOOP_QOS)
-        self.empty = np.zeros(0)
         self.image_sub = create_wire_subscription(self, WfsFrame, TOPIC_WFS_IMAGE, self.on_image, LOOP_QOS,
                                                   on_error=self.count_rejected)
         self._image_codec = WireCodec(WfsFrame)
