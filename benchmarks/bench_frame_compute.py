@@ -38,6 +38,7 @@ from eclips_disturbance.replay import TelescopeSource  # noqa: E402
 from eclips_disturbance.synthetic import generate_sample, sample_basis_id  # noqa: E402
 from eclips_dm.dm import DeformableMirror, ModalDm  # noqa: E402
 from eclips_dm.driver import DmDriver  # noqa: E402
+from eclips_dm.state import opd_of_shape, shape_of_command  # noqa: E402
 from eclips_rtc.calibrate import calibrate_basis  # noqa: E402
 from eclips_rtc.rtc import ControllerSet, ModalRtc  # noqa: E402
 from eclips_rtc.transfer import LoopModel  # noqa: E402
@@ -164,7 +165,7 @@ class Baseline:
     def dm(self, command_m: np.ndarray) -> np.ndarray:
         modal = self.loop.driver.modal_dm
         actuators_m = modal.mode_to_actuator_m @ command_m
-        clipped = int(np.count_nonzero(np.abs(actuators_m) > self.loop.driver.stroke_m))
+        clipped = int(np.count_nonzero(np.abs(actuators_m) > self.loop.driver.modal_dm.dm.stroke_m))
         if clipped:
             return modal.dm.opd_m(actuators_m)
         return np.tensordot(command_m, modal.fitted_opd_m, axes=1)
@@ -203,7 +204,8 @@ class Current:
         return self.loop.rtc.estimate(image_e)
 
     def dm(self, command_m: np.ndarray) -> np.ndarray:
-        return self.loop.driver.opd_m(command_m)[0]
+        shape = shape_of_command(self.loop.driver.modal_dm, command_m)
+        return opd_of_shape(self.loop.driver.modal_dm, shape.modal_m, shape.actuators_m)
 
 
 def run_loop(path, loop: Loop, frames: int, warmup: int, keep: int):

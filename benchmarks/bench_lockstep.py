@@ -3,7 +3,7 @@
 Run::
 
     ./eclips exec python benchmarks/bench_lockstep.py            # the demo's configuration
-    ./eclips exec python benchmarks/bench_lockstep.py --deployments composed,processes --duration-s 2
+    ./eclips exec python benchmarks/bench_lockstep.py --deployments 'composed;processes' --duration-s 2
 
 Each deployment runs the demo's loop (``eclips_loop`` with the RunSpec defaults:
 sample B, 1 kHz, 128 px grid, 64 px WFS, 10 modes, recorder on, lockstep) for
@@ -70,9 +70,9 @@ def read_bag(bag: Path) -> dict:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--deployments", default="composed,processes,telescope,wfs|rtc,dm",
-                        help="deployments separated by ';' or by ',' between the named ones "
-                             "(groups as in --deployment of eclips_loop, e.g. 'telescope,wfs|rtc,dm')")
+    parser.add_argument("--deployments", default="composed;processes;telescope,wfs|rtc,dm",
+                        help="deployments separated by ';' (groups as in --deployment of eclips_loop, "
+                             "e.g. 'telescope,wfs|rtc,dm')")
     parser.add_argument("--duration-s", type=float, default=5.0, help="simulated time of each run")
     parser.add_argument("--grid-size-px", type=int, default=128)
     parser.add_argument("--pixels-across", type=int, default=64)
@@ -80,7 +80,7 @@ def main(argv=None) -> int:
     parser.add_argument("--bags-dir", type=Path, default=Path("bags"))
     parser.add_argument("--cache-dir", type=Path, default=Path("runs/cache"))
     args = parser.parse_args(argv)
-    deployments = split_deployments(args.deployments)
+    deployments = [d.strip() for d in args.deployments.split(";") if d.strip()]
     if "processes" not in deployments:
         deployments.append("processes")     # the reference of the byte comparison
     shutil.rmtree(args.work_dir, ignore_errors=True)
@@ -111,16 +111,6 @@ def main(argv=None) -> int:
         print(f"{deployment:<26}{r['frames_per_s']:>9.0f}{r['frames']:>8}  {same:<24}{calls}{rest}")
     ok = all(r["bytes"] == reference["bytes"] for r in results.values()) if reference else False
     return 0 if ok and len(results) == len(deployments) else 1
-
-
-def split_deployments(text: str) -> list[str]:
-    """'composed,processes,telescope,wfs|rtc,dm' -> ['composed', 'processes', 'telescope,wfs|rtc,dm']."""
-    if ";" in text:
-        return [d.strip() for d in text.split(";") if d.strip()]
-    named, groups = [], []
-    for part in text.split(","):
-        (named if part in ("composed", "processes") and not groups else groups).append(part)
-    return named + ([",".join(groups)] if groups else [])
 
 
 if __name__ == "__main__":

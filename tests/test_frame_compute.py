@@ -1,5 +1,4 @@
 """The optimised per-frame paths against the straightforward full-grid formulas."""
-import math
 
 import numpy as np
 import pytest
@@ -8,7 +7,7 @@ from eclips_disturbance.pca import PcaBasis
 from eclips_disturbance.pupil import make_luvoir_a_pupil
 from eclips_disturbance.replay import TelescopeSource
 from eclips_dm.dm import DeformableMirror, ModalDm
-from eclips_dm.driver import DmDriver
+from eclips_dm.state import opd_of_shape, shape_of_command
 from eclips_wfs.detector import GAUSSIAN_PHOTON_THRESHOLD_E, ZwfsDetector, bin_image
 from eclips_wfs.sensor import DmHistory, ExposureModel
 from eclips_wfs.zwfs import _SERIES_MAX_ABS_RAD, FastZwfs, _sine_and_versine
@@ -174,15 +173,14 @@ def test_replay_scatters_the_synthesis_into_the_static_map(basis):
 def test_dm_opd_is_the_sum_of_fitted_modes(basis):
     mirror = DeformableMirror(make_luvoir_a_pupil(32), 16, stroke_m=1e-6)
     modal = ModalDm(mirror, basis.modes_m[:4])
-    driver = DmDriver(modal, 1.5, 1e-3)
     command_m = 1e-9 * np.array([1.0, -2.0, 0.5, 3.0])
-    opd_m, clipped = driver.opd_m(command_m)
-    assert clipped == 0
+    shape = shape_of_command(modal, command_m)
+    opd_m = opd_of_shape(modal, shape.modal_m, shape.actuators_m)
+    assert shape.clipped == 0 and shape.actuators_m is None
     np.testing.assert_allclose(opd_m, np.tensordot(command_m, modal.fitted_opd_m, axes=1),
                                rtol=0, atol=1e-15 * np.abs(opd_m).max())
     big_m = 1e3 * command_m
     actuators_m = modal.actuators_m(big_m)
-    opd_m, clipped = driver.opd_m(big_m)
-    assert clipped == np.count_nonzero(np.abs(actuators_m) > 1e-6) > 0
-    np.testing.assert_array_equal(opd_m, mirror.opd_m(actuators_m))
-    assert math.isclose(driver.stroke_m, 1e-6)
+    shape = shape_of_command(modal, big_m)
+    assert shape.clipped == np.count_nonzero(np.abs(actuators_m) > 1e-6) > 0
+    np.testing.assert_array_equal(opd_of_shape(modal, shape.modal_m, shape.actuators_m), mirror.opd_m(actuators_m))

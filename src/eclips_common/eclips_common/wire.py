@@ -26,6 +26,8 @@ import struct
 
 import numpy as np
 
+from .msgconv import stamp_from_seconds
+
 _ENCAPSULATION = b"\x00\x01\x00\x00"
 _U32 = struct.Struct("<I")
 _PRIMITIVES = {
@@ -172,13 +174,9 @@ class WireCodec:
 
 
 def stamp_fields(time_s: float) -> dict:
-    """``stamp_sec`` and ``stamp_nanosec`` of a header stamped ``time_s`` (as msgconv.stamp_from_seconds)."""
-    nanoseconds = int(round(time_s * 1e9))
-    return {"stamp_sec": nanoseconds // 1_000_000_000, "stamp_nanosec": nanoseconds % 1_000_000_000}
-
-
-def stamp_seconds(values: dict) -> float:
-    return values["stamp_sec"] + values["stamp_nanosec"] * 1e-9
+    """``stamp_sec`` and ``stamp_nanosec`` of a header stamped ``time_s`` (msgconv.stamp_from_seconds)."""
+    stamp = stamp_from_seconds(time_s)
+    return {"stamp_sec": stamp.sec, "stamp_nanosec": stamp.nanosec}
 
 
 class WirePublisher:

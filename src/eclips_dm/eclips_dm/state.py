@@ -49,7 +49,9 @@ def shape_of_command(modal_dm: ModalDm, coefficients_m: np.ndarray) -> DmShape:
     """The shape a modal command gives the mirror, with the stroke limits."""
     actuators_m = modal_dm.actuators_m(coefficients_m)
     stroke_m = modal_dm.dm.stroke_m
-    clipped = int(np.count_nonzero(np.abs(actuators_m) > stroke_m))
+    # Two reductions settle the usual case (nothing clipped) without the temporaries of counting.
+    within = actuators_m.max(initial=-np.inf) <= stroke_m and actuators_m.min(initial=np.inf) >= -stroke_m
+    clipped = 0 if within else int(np.count_nonzero(np.abs(actuators_m) > stroke_m))
     if clipped:
         modal_dm.dm.clip_count += clipped
         return DmShape(np.asarray(coefficients_m, dtype=float), np.clip(actuators_m, -stroke_m, stroke_m), clipped)
