@@ -27,6 +27,7 @@ class EventKind(enum.IntEnum):
     WRITE_FAILED = 4
     NODE_DIED = 5
     NODE_STATE = 6
+    CONTROLLER_UPDATE = 7
 
 
 #: LoopStatus ``state`` of a node that stops cleanly (eclips_common.node.run_node).

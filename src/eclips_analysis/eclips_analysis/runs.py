@@ -54,11 +54,11 @@ LOOP_STATUS = "eclips_msgs/msg/LoopStatus"
 OPEN_LOOP = "open_loop"
 #: Roles of the series, by the ModalVector constant naming their quantity.
 ROLES = {"residual": "TRUE_RESIDUAL", "disturbance": "DISTURBANCE",
-         "reconstructed": "RECONSTRUCTED_RESIDUAL"}
+         "reconstructed": "RECONSTRUCTED_RESIDUAL", "pseudo_open_loop": "PSEUDO_OPEN_LOOP"}
 #: The same roles in a DmCommand, by field. Its command (values_m) is not analysed:
 #: the report compares the residual with the disturbance and the estimate with the truth.
 DM_COMMAND_FIELDS = {"residual": "true_residual_m", "disturbance": "true_disturbance_m",
-                     "reconstructed": "estimate_m"}
+                     "reconstructed": "estimate_m", "pseudo_open_loop": "pseudo_open_loop_m"}
 
 
 class NotAnEclipsRun(ValueError):
@@ -142,7 +142,7 @@ def _dm_command_series(msg, answered: set):
         return
     answered.add(msg.answers_frame_index)
     for role, name in DM_COMMAND_FIELDS.items():
-        values = getattr(msg, name)
+        values = getattr(msg, name, ())  # bags recorded before pseudo_open_loop_m existed lack it
         if len(values):
             yield role, name, msg.answers_frame_index, msg.exposure_end_s, values
 
@@ -286,7 +286,9 @@ def _read_run(path: Path, bag: Path, progress: bool, recovery: RecoveryReport | 
                 raw = _collect(reader, commands, _dm_command_series, set(), progress, path.name)
             if "residual" not in raw and modal:
                 constants = reader.typestore.types[MODAL_VECTOR]
-                roles = {getattr(constants, const): role for role, const in ROLES.items()}
+                # A bag's own ModalVector definition may predate a quantity (PSEUDO_OPEN_LOOP).
+                roles = {getattr(constants, const): role for role, const in ROLES.items()
+                         if hasattr(constants, const)}
                 raw = _collect(reader, modal, _modal_vector_series, roles, progress, path.name)
             event_connections = [c for c in reader.connections if c.msgtype == LOOP_EVENT]
             events = []

@@ -77,6 +77,19 @@ rtc:
     # Frames after the loop closes (start, resume after an outage) that the divergence
     # detector does not judge: the start-up transient, and late first commands.
     divergence_grace_frames: 100
+    # fixed: controller_file, or integrator_gain on every mode. learned_predictor (POL
+    # predictor by ridge least squares), lqg (oscillators + continuum identified from
+    # POL, Kalman filter and LQ regulator), adaptive_integrator (gains re-optimised on
+    # the PSDs of POL): start as fixed, learn from the pseudo-open-loop telemetry and
+    # swap the learned controller in between frames once it passes the pole check
+    # (docs/controllers.md).
+    controller: fixed
+    learning_update_period_s: 2.0   # between two fits (simulated time in lockstep)
+    learning_window_s: 10.0         # telemetry a fit uses, the most recent
+    learning_min_window_s: 2.0      # telemetry before the first fit
+    predictor_order: 10
+    predictor_regularisation: 1.0e-3
+    lqg_max_lines: 2
 dm:
   ros__parameters:
     stroke_m: 1.0e-6           # surface stroke of each actuator [m]

@@ -29,6 +29,7 @@ from eclips_common.isolation import DDS_TRANSPORTS
 from eclips_common.realtime import loop_priorities
 from eclips_disturbance import bags
 from eclips_disturbance.cli import write_sample_bag
+from eclips_rtc.learning import LEARNED_KINDS
 from eclips_rtc.transfer import LoopModel
 from eclips_wfs.calibrate import calibrate_basis
 from eclips_wfs.calibration import Calibration
@@ -55,7 +56,9 @@ class RunSpec:
     (e.g. ``bench=telescope,dm;camera=wfs;rtc_box=rtc``), which ``host_backend``
     (`eclips_bringup.hosts.HOST_BACKENDS`) makes: ``local`` (this machine) or
     ``netns`` (a network namespace each); ``dds_transport`` is ``shm`` or ``udp``
-    (`eclips_common.isolation.DDS_TRANSPORTS`: ``udp`` for a run whose nodes will be killed).
+    (`eclips_common.isolation.DDS_TRANSPORTS`: ``udp`` for a run whose nodes will be killed);
+    ``learning`` (`eclips_rtc.learning.LEARNED_KINDS`, '' for none) makes the RTC learn that
+    controller from its telemetry, starting from ``controller``'s (the prediction is for those).
     """
 
     sample: str = "B"
@@ -80,8 +83,11 @@ class RunSpec:
     hosts: str = ""
     host_backend: str = "local"
     dds_transport: str = "shm"
+    learning: str = ""
 
     def __post_init__(self):
+        if self.learning and self.learning not in LEARNED_KINDS:
+            raise ValueError(f"learning must be '' or one of {LEARNED_KINDS}, got {self.learning!r}")
         if self.noise_model not in NOISE_MODELS:
             raise ValueError(f"noise_model must be one of {NOISE_MODELS}, got {self.noise_model!r}")
         if self.timing not in TIMINGS:
@@ -113,7 +119,8 @@ class RunSpec:
     def name(self) -> str:
         """The choices that tell runs apart, as a folder name (the replayed bag's name, if one is given)."""
         source = Path(self.bag_path).name if self.bag_path else self.sample.lower()
-        return (f"{source}_{self.controller}_{self.rate_hz:g}hz_mv{self.magnitude_v:+g}_{self.pixels_across}px_"
+        controller = f"{self.controller}-{self.learning}" if self.learning else self.controller
+        return (f"{source}_{controller}_{self.rate_hz:g}hz_mv{self.magnitude_v:+g}_{self.pixels_across}px_"
                 f"{self.num_modes}modes_delay{self.delay_frames:g}_{self.duration_s:g}s_seed{self.seed}_{self.timing}")
 
 
@@ -239,7 +246,8 @@ def prepare_run(spec: RunSpec, run_dir: Path, bags_dir: Path = Path("bags"),
             **({"groups": groups} if groups else {}), **({"hosts": spec.host_entries()} if spec.hosts else {}))
     _update(params, "telescope", source="bag", bag_path=str(bag), max_frames=spec.num_frames)
     _update(params, "wfs", magnitude_v=float(spec.magnitude_v), seed=int(spec.seed))
-    _update(params, "rtc", calibration_file=str(calibration_file), controller_file=str(controller_file))
+    _update(params, "rtc", calibration_file=str(calibration_file), controller_file=str(controller_file),
+            controller=spec.learning or "fixed")
     for node, priority in loop_priorities(spec.realtime_priority).items():
         _update(params, node, realtime_priority=priority)
     params_file = run_dir / "params.yaml"

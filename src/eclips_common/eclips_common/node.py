@@ -128,8 +128,11 @@ class LoopNode(Node):
         else:
             self.get_logger().info(message)
         self.publish_status()
-        event = LoopEvent(kind=LoopEvent.NODE_STATE, reporter=self.get_name(), node_name=self.get_name(),
-                          message=f"{self.get_name()}: {state}: {message}")
+        self.publish_event(LoopEvent.NODE_STATE, f"{self.get_name()}: {state}: {message}")
+
+    def publish_event(self, kind: int, message: str) -> None:
+        """A LoopEvent of ``kind`` about this node, now (the recorder writes it into the run's bag)."""
+        event = LoopEvent(kind=kind, reporter=self.get_name(), node_name=self.get_name(), message=message)
         now_ns = time.time_ns()
         event.header.stamp.sec, event.header.stamp.nanosec = divmod(now_ns, 10**9)
         event.span_start_ns = now_ns

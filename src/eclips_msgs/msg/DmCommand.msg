@@ -15,3 +15,5 @@ bool safe_state                   # sent by the RTC in a safe state (loop open):
 float64[] estimate_m              # the RTC's estimate of the residual from that frame [m rms per mode]; empty in a safe state
 float64[] true_residual_m         # ground truth of that frame (WfsFrame.true_residual_m), empty if the WFS had no basis
 float64[] true_disturbance_m      # ground truth of that frame (WfsFrame.true_disturbance_m)
+float64[] pseudo_open_loop_m      # the RTC's pseudo-open-loop telemetry of that frame: estimate_m + the DM state that exposure
+                                  # saw, by the RTC's own commands and delay model [m rms per controlled mode]; empty when not closed

@@ -107,6 +107,24 @@ class ArmaBank:
         self._measurements[:] = steady_m[:, None]
         self._commands[:] = c[:, None]
 
+    def load_history(self, measurements_m, commands_m) -> None:
+        """Continue the recursion from a loop's past: ``measurements_m``, ``commands_m`` (N, K), oldest first.
+
+        For a controller swapped in while the loop runs: its next command is the one
+        it would give had it been running all along on the same measurements and
+        commands (missing history, N shorter than the recursion, counts as 0).
+        """
+        m = np.asarray(measurements_m, dtype=float)
+        c = np.asarray(commands_m, dtype=float)
+        for name, arr in (("measurements_m", m), ("commands_m", c)):
+            if arr.ndim != 2 or arr.shape[1] != self.num_modes:
+                raise ValueError(f"{name} must be (N, {self.num_modes}), got shape {arr.shape}")
+        self.reset()
+        n_m = min(m.shape[0], self._measurements.shape[1])
+        n_c = min(c.shape[0], self._commands.shape[1])
+        self._measurements[:, :n_m] = m[::-1][:n_m].T
+        self._commands[:, :n_c] = c[::-1][:n_c].T
+
     def update(self, measurement) -> np.ndarray:
         """Take ``M_k`` (K,) and return ``C_k`` (K,)."""
         m = np.asarray(measurement, dtype=float)

@@ -108,7 +108,7 @@ class ModalRtc:
                              f"{calibration.num_modes} modes")
         self.calibration = calibration
         self.controllers = controllers
-        # Read every frame (divergence detector): computed once, the coefficients never change.
+        # Read every frame (divergence detector): computed here and at each swap, not per frame.
         self._controlled = np.any(controllers.a != 0, axis=1)
         self._controlled.flags.writeable = False
 
@@ -142,6 +142,20 @@ class ModalRtc:
 
     def reset(self) -> None:
         self.controllers.reset()
+
+    def swap_controllers(self, controllers: ArmaBank, measurements_m, commands_m) -> None:
+        """Replace the controllers between two frames, continuing from the loop's past (``ArmaBank.load_history``).
+
+        ``measurements_m``, ``commands_m``: (N, K), oldest first, the frames the
+        current controllers processed.
+        """
+        if controllers.num_modes != self.num_modes:
+            raise ValueError(f"{controllers.num_modes} controllers to replace {self.num_modes}")
+        controllers.load_history(measurements_m, commands_m)
+        self.controllers = controllers
+        controlled = np.any(controllers.a != 0, axis=1)
+        controlled.flags.writeable = False
+        self._controlled = controlled
 
     def restart_from(self, command_m: np.ndarray) -> None:
         """Resume control of a DM holding ``command_m`` (K,) (``ArmaBank.restart_from``)."""

@@ -23,6 +23,14 @@ Faults (``docs/faults.md``, logic in ``safety.py``):
   after the loop closes: the start-up transient is not a divergence), the RTC
   opens the loop (``open_loop``): it commands
   the DM flat once and sends nothing more until it is restarted.
+
+Learned controllers (``controller``: ``learned_predictor``, ``lqg``,
+``adaptive_integrator``; ``learning.py``, ``online.py``): the loop starts with the
+fixed controllers, the RTC keeps the pseudo-open-loop telemetry of every frame
+(sent with each command, ``pseudo_open_loop_m``), a fit runs every
+``learning_update_period_s`` on the last ``learning_window_s``, and a fit whose closed
+loop passes the pole check is swapped in between two frames; a refused one is
+logged, the controllers in use stay. Each outcome is a CONTROLLER_UPDATE event.
 """
 from __future__ import annotations
 
@@ -39,13 +47,18 @@ from eclips_common.qos import (LOOP_QOS, STATUS_QOS, TOPIC_COMMAND, TOPIC_STATUS
                                VECTOR_QOS)
 from eclips_common.watchdog import StreamWatchdog
 from eclips_common.wire import WireCodec, create_wire_subscription, stamp_fields
-from eclips_msgs.msg import DmCommand, LoopStatus, WfsFrame
+from eclips_msgs.msg import DmCommand, LoopEvent, LoopStatus, WfsFrame
 from eclips_wfs.calibration import Calibration
 
+from .learning import LEARNED_KINDS, LearningConfig
+from .online import OnlineLearner
 from .rtc import ControllerSet, ModalRtc
 from .safety import (DIVERGENCE_WINDOW_FRAMES, OPEN_LOOP, RUNNING, SAFE_STATES, SKIPPING, DivergenceDetector,
                      SafeCommand)
+from .telemetry import PolTelemetry
 from .transfer import LoopModel
+
+FIXED = "fixed"
 
 PARAMS = [
     RATE_HZ,
@@ -70,6 +83,20 @@ PARAMS = [
           f"{DIVERGENCE_WINDOW_FRAMES} frames, that opens the loop [m]", min_value=1e-15, max_value=1.0),
     Param("divergence_grace_frames", 100, "frames after the loop closes (start, resume) that the divergence "
           "detector does not judge: the start-up transient", min_value=0, max_value=1_000_000),
+    Param("controller", FIXED, "fixed: controller_file, or integrator_gain on every mode; learned_predictor, "
+          "lqg, adaptive_integrator: start as fixed, then learn from the pseudo-open-loop telemetry",
+          choices=(FIXED,) + LEARNED_KINDS),
+    Param("learning_update_period_s", 2.0, "time between two fits of a learned controller [s] (simulated time "
+          "in lockstep)", min_value=0.001, max_value=3600.0),
+    Param("learning_window_s", 10.0, "telemetry a fit uses, the most recent [s]", min_value=0.01,
+          max_value=600.0),
+    Param("learning_min_window_s", 2.0, "telemetry before the first fit [s]; <= learning_window_s",
+          min_value=0.01, max_value=600.0),
+    Param("predictor_order", 10, "learned_predictor: taps of the POL predictor per mode", min_value=1,
+          max_value=200),
+    Param("predictor_regularisation", 1e-3, "learned_predictor: ridge weight, relative to the mean power of "
+          "its regressors", min_value=0.0, max_value=1e3),
+    Param("lqg_max_lines", 2, "lqg: vibration lines identified per mode", min_value=0, max_value=5),
     RECORDED,
 ]
 
@@ -88,6 +115,9 @@ class RtcNode(LoopNode):
         self.last_wfs_index = -1
         self.last_command_m = np.zeros(self.rtc.num_modes)
         self.safe_command, self.divergence = self._build_safety()
+        self.telemetry, self.learner = self._build_learning()
+        self.controller_updates = 0
+        self.controller_updates_refused = 0
         self.cmd_pub = self.create_recorded_publisher(DmCommand, TOPIC_COMMAND, VECTOR_QOS)
         # The DM, and the recorder: the command is the run's record of every frame.
         self.add_output(self.cmd_pub, 2 if self.p["recorded"] else 1)
@@ -116,6 +146,46 @@ class RtcNode(LoopNode):
         except ValueError as exc:
             raise ParameterError(name, "bleed_factor_per_frame", f"refused: {exc}") from exc
         return safe_command, DivergenceDetector(p["divergence_threshold_m"], grace_frames=p["divergence_grace_frames"])
+
+    def _build_learning(self) -> tuple[PolTelemetry, OnlineLearner | None]:
+        p, name = self.p, self.get_name()
+        loop = LoopModel(p["rate_hz"], p["delay_frames"])
+        num_modes = self.rtc.num_modes
+        if p["controller"] == FIXED:
+            return PolTelemetry(loop, num_modes, loop.discrete_plant().size), None
+        if p["learning_min_window_s"] > p["learning_window_s"]:
+            raise ParameterError(name, "learning_min_window_s", f"is {p['learning_min_window_s']} s, more than "
+                                 f"learning_window_s ({p['learning_window_s']} s)")
+        window_frames = max(int(round(p["learning_window_s"] * p["rate_hz"])), loop.discrete_plant().size)
+        config = LearningConfig(p["controller"], window_frames, p["predictor_order"],
+                                p["predictor_regularisation"], p["lqg_max_lines"])
+        learner = OnlineLearner(config, loop, update_frames=max(1, int(round(p["learning_update_period_s"]
+                                                                             * p["rate_hz"]))),
+                                min_frames=max(1, int(round(p["learning_min_window_s"] * p["rate_hz"]))),
+                                background=p["timing"] == "realtime")
+        return PolTelemetry(loop, num_modes, window_frames), learner
+
+    def _take_update(self, frame_index: int) -> None:
+        """Swap in the learned controller whose fit finished, between two frames (or report its refusal)."""
+        update = self.learner.take()
+        if update is None:
+            return
+        what = f"{self.p['controller']} fit {update.fit_index} on {update.frames_used} frames"
+        if update.bank is None:
+            self.controller_updates_refused += 1
+            message = f"{what} refused: {update.refused}; the controllers in use stay"
+            self.get_logger().warning(message)
+        else:
+            self.rtc.swap_controllers(update.bank, self.telemetry.measurements_m(), self.telemetry.commands_m())
+            self.controller_updates += 1
+            message = f"{what} swapped in at WFS frame {frame_index}"
+            self.get_logger().info(message)
+        self.publish_event(LoopEvent.CONTROLLER_UPDATE, f"{self.get_name()}: {message}")
+
+    def destroy_node(self):
+        if self.learner is not None:
+            self.learner.close()
+        return super().destroy_node()
 
     def _build_rtc(self) -> ModalRtc:
         p, name = self.p, self.get_name()
@@ -195,17 +265,26 @@ class RtcNode(LoopNode):
         stamp = self.stamp_like(frame)
         truth = {"estimate_m": estimate_m, "true_residual_m": frame["true_residual_m"],
                  "true_disturbance_m": frame["true_disturbance_m"]}
+        measured_m = estimate_m[:self.rtc.num_modes]
         if self.state == OPEN_LOOP:
             # Open: the DM stays flat, and every frame is still answered (a lockstep loop
             # goes on in simulated time) and recorded.
-            self.publish_command(np.zeros(self.rtc.num_modes), exposure_end_s, stamp, safe_state=True, record=truth)
+            flat_m = np.zeros(self.rtc.num_modes)
+            truth["pseudo_open_loop_m"] = self.telemetry.add(measured_m, flat_m)
+            self.publish_command(flat_m, exposure_end_s, stamp, safe_state=True, record=truth)
         else:
-            rms_m = self.divergence.update(estimate_m[:self.rtc.num_modes][self.rtc.controlled])
+            rms_m = self.divergence.update(measured_m[self.rtc.controlled])
             if rms_m is not None:
                 self._open_loop(k, rms_m, exposure_end_s, stamp, truth)
             else:
-                self.publish_command(self.rtc.control(estimate_m), exposure_end_s, stamp, record=truth)
+                if self.learner is not None:
+                    self._take_update(k)
+                command_m = self.rtc.control(estimate_m)
+                truth["pseudo_open_loop_m"] = self.telemetry.add(measured_m, command_m)
+                self.publish_command(command_m, exposure_end_s, stamp, record=truth)
                 self.times.mark("published", k, time.time())
+                if self.learner is not None:
+                    self.learner.frame(self.telemetry)
         self.count_processed(k, started)
 
     def _skip_stale(self, frame_index: int, age_s: float) -> None:
@@ -330,6 +409,9 @@ class RtcNode(LoopNode):
     def _resume(self, frame_index: int, outage_s: float) -> None:
         """Close the loop again from the command the DM holds after a WFS outage."""
         self.rtc.restart_from(self.last_command_m)
+        self.telemetry.reset(self.last_command_m)
+        if self.learner is not None:
+            self.learner.restart()
         self.divergence.reset()
         left = self.state
         self.state = RUNNING
@@ -345,6 +427,10 @@ class RtcNode(LoopNode):
         """
         self.rtc.reset()
         flat_m = np.zeros(self.rtc.num_modes)
+        self.telemetry.reset()
+        if self.learner is not None:
+            self.learner.restart()
+        record["pseudo_open_loop_m"] = self.telemetry.add(record["estimate_m"][:self.rtc.num_modes], flat_m)
         if self.p["timing"] == "lockstep":
             # Simulated time: the flat command lands when the frame's own command would have.
             self.publish_command(flat_m, exposure_end_s, stamp, safe_state=True, record=record)

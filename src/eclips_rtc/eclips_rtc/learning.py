@@ -1,0 +1,408 @@
+"""Controllers learned from the RTC's own pseudo-open-loop telemetry (``telemetry.py``).
+
+The paper optimises its controllers on the true disturbance PSDs; a real RTC has
+only what its WFS measured. Three learners, each giving per-mode coefficients in
+the RTC's recursion (``controllers.py``), so that the project's pole check, the
+swap between frames and the analytic model (``transfer.py``) apply to them as to
+the optimised integrators and ARMA(2,2):
+
+- :func:`fit_pol_predictor`: a linear predictor on POL, ``C_k = sum_i h_i POL_{k-i}``,
+  fitted by ridge least squares to minimise the frame residual it would leave
+  over the telemetry window (the data-driven predictive control of CACAO);
+- :func:`identify_vibration_model` and :func:`lqg_controller`: a damped oscillator
+  per identified line plus a first-order continuum, identified by maximum
+  likelihood (prediction error) from POL; steady-state Kalman filter and LQ
+  regulator (``scipy.linalg.solve_discrete_are``) with the loop's delay in the
+  regulator's state;
+- :func:`reoptimise_integrator`: the disturbance and noise PSDs estimated from
+  POL, the integrator gains re-optimised with ``optimize.optimize_integrator``.
+
+A controller acting on POL, ``C = (N/D) POL`` with ``POL = M + P C``, is the
+recursion on the measurement ``C (D - N P) = N M``: :func:`pol_controller_to_arma`.
+Its nominal closed loop has the characteristic polynomial ``D`` (the
+disturbance is fed forward), so what the pole check refuses is a controller whose
+own recursion ``D - N P`` has a root outside the unit circle.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.polynomial import polynomial as npoly
+from scipy.linalg import LinAlgError, solve, solve_discrete_are
+from scipy.ndimage import median_filter
+from scipy.optimize import minimize
+from scipy.signal import find_peaks, lfilter, ss2tf, welch
+
+from .optimize import ResidualModel, optimize_integrator
+from .transfer import LoopModel, wfs_tf
+
+LEARNED_KINDS = ("learned_predictor", "lqg", "adaptive_integrator")
+# Welch segments of about this many seconds (lines of a few Hz apart resolved at 100 Hz and 1 kHz).
+_PSD_SEGMENT_S = 2.56
+# Upper part of the band [fraction of Nyquist] whose PSD gives the white noise floor.
+_NOISE_BAND = (0.75, 1.0)
+# A line is a PSD peak this many times above the running median of the spectrum.
+_LINE_PROMINENCE = 8.0
+# Regulator's weight on the command [relative to the plant's], only to keep the LQ problem regular:
+# the delay makes the cost independent of the command computed this frame.
+_COMMAND_WEIGHT = 1e-6
+# Telemetry rows below which a vibration model is not identified (a few periods of the slowest lines).
+_MIN_IDENTIFY_FRAMES = 128
+
+
+def _as_modes(pol_m) -> np.ndarray:
+    pol = np.asarray(pol_m, dtype=float)
+    if pol.ndim == 1:
+        pol = pol[:, None]
+    if pol.ndim != 2:
+        raise ValueError(f"POL telemetry must be (frames, modes), got shape {pol.shape}")
+    if not np.all(np.isfinite(pol)):
+        raise ValueError("POL telemetry has non-finite values")
+    return pol
+
+
+def pol_controller_to_arma(num, den, plant) -> tuple[np.ndarray, np.ndarray]:
+    """The RTC's ``(a, b)`` of controllers that act on POL, ``C = (N/D) POL``.
+
+    Parameters
+    ----------
+    num, den : array_like, shape (K, n) and (K, d)
+        Ascending powers of z^-1 per mode; ``den[:, 0] == 1``.
+    plant : array_like
+        The loop's discrete plant (``LoopModel.discrete_plant``), ``plant[0] == 0``.
+
+    Returns
+    -------
+    a : ndarray (K, n)
+        ``N``.
+    b : ndarray (K, max(d, n + len(plant) - 1) - 1)
+        ``-(D - N P)`` without its constant term 1.
+    """
+    num = np.atleast_2d(np.asarray(num, dtype=float))
+    den = np.atleast_2d(np.asarray(den, dtype=float))
+    plant = np.asarray(plant, dtype=float)
+    if plant[0] != 0.0:
+        raise ValueError("the plant must have no direct term (a delay of at least one sample)")
+    if not np.allclose(den[:, 0], 1.0):
+        raise ValueError("den must be monic (den[:, 0] == 1)")
+    rows = [npoly.polysub(d, npoly.polymul(n, plant)) for n, d in zip(num, den)]
+    width = max(len(r) for r in rows)
+    b = np.zeros((num.shape[0], width - 1))
+    for mode, r in enumerate(rows):
+        b[mode, :len(r) - 1] = -r[1:]
+    return num.copy(), b
+
+
+def fit_pol_predictor(pol_m, loop: LoopModel, order: int, regularisation: float) -> np.ndarray:
+    """Per-mode FIR predictor on POL minimising the frame residual over the telemetry.
+
+    With ``C_k = sum_i h_i POL_{k-i}`` the frame residual is
+    ``r_k = phi_k - sum_j p_j C_{k-j} = POL_k - n_k - sum_i h_i z_{k-i}``, ``z = p * POL``
+    the POL through the plant; ``z`` holds no POL after ``k - 1``, so the WFS noise
+    ``n_k`` is independent of it and the least squares on ``POL_k`` minimise the
+    residual variance itself (noise propagation included).
+
+    Parameters
+    ----------
+    pol_m : array_like, shape (N, K)
+    loop : LoopModel
+    order : int
+        Taps per mode, >= 1.
+    regularisation : float
+        Ridge weight relative to the mean diagonal of the normal matrix, >= 0.
+
+    Returns
+    -------
+    h : ndarray (K, order)
+
+    Raises
+    ------
+    ValueError
+        Too little telemetry for the order, bad order or regularisation, non-finite POL.
+    """
+    pol = _as_modes(pol_m)
+    if order < 1:
+        raise ValueError(f"order must be >= 1, got {order}")
+    if not np.isfinite(regularisation) or regularisation < 0:
+        raise ValueError(f"regularisation must be finite and >= 0, got {regularisation}")
+    plant = loop.discrete_plant()
+    first = order + plant.size - 1
+    if pol.shape[0] < first + 4 * order:
+        raise ValueError(f"{pol.shape[0]} frames of telemetry for a predictor of order {order}: "
+                         f"at least {first + 4 * order} needed")
+    z = lfilter(plant, [1.0], pol, axis=0)
+    rows = np.arange(first, pol.shape[0])
+    h = np.zeros((pol.shape[1], order))
+    for mode in range(pol.shape[1]):
+        x = z[rows[:, None] - np.arange(order)[None, :], mode]
+        normal = x.T @ x
+        ridge = regularisation * np.trace(normal) / order
+        if not np.trace(normal) > 0:
+            continue  # a mode with no signal is left open
+        h[mode] = solve(normal + ridge * np.eye(order), x.T @ pol[rows, mode], assume_a="pos")
+    return h
+
+
+@dataclass(frozen=True)
+class VibrationModel:
+    """One mode's POL as a first-order continuum, damped oscillators and white noise.
+
+    ``x_{k+1} = rho x_k + w``, each line ``s_{k+1} = 2 r cos(2 pi f T) s_k - r^2 s_{k-1} + w_l``
+    with ``r = exp(-2 pi zeta f T)``; ``POL_k = x_k + sum s_k + n_k``.
+
+    Attributes
+    ----------
+    rate_hz : float
+    continuum_pole : float
+        ``rho`` in (0, 1).
+    continuum_excitation_m2 : float
+        Variance of ``w`` [m^2].
+    lines_hz, damping, line_excitation_m2 : tuple of float
+        Per line: frequency, damping ratio, excitation variance [m^2].
+    noise_var_m2 : float
+        Variance of the WFS noise ``n`` [m^2].
+    """
+
+    rate_hz: float
+    continuum_pole: float
+    continuum_excitation_m2: float
+    lines_hz: tuple
+    damping: tuple
+    line_excitation_m2: tuple
+    noise_var_m2: float
+
+    def state_space(self):
+        """``(A, H, Q, R)`` of the model: state transition, output row, process and noise covariances."""
+        n = 1 + 2 * len(self.lines_hz)
+        a = np.zeros((n, n))
+        q = np.zeros((n, n))
+        h = np.zeros((1, n))
+        a[0, 0] = self.continuum_pole
+        q[0, 0] = self.continuum_excitation_m2
+        h[0, 0] = 1.0
+        for i, (f_hz, zeta, var) in enumerate(zip(self.lines_hz, self.damping, self.line_excitation_m2)):
+            j = 1 + 2 * i
+            r = np.exp(-2 * np.pi * zeta * f_hz / self.rate_hz)
+            a[j, j] = 2 * r * np.cos(2 * np.pi * f_hz / self.rate_hz)
+            a[j, j + 1] = -r ** 2
+            a[j + 1, j] = 1.0
+            q[j, j] = var
+            h[0, j] = 1.0
+        return a, h, q, np.array([[self.noise_var_m2]])
+
+
+def _kalman_gain(a, h, q, r) -> tuple[np.ndarray, float]:
+    """Steady-state predictor covariance's gain ``K`` (x_{k|k} = x_{k|k-1} + K e_k) and innovation variance."""
+    p = solve_discrete_are(a.T, h.T, q, r)
+    s = float((h @ p @ h.T + r)[0, 0])
+    return (p @ h.T) / s, s
+
+
+def _innovations(model: VibrationModel, pol: np.ndarray) -> tuple[np.ndarray, float]:
+    a, h, q, r = model.state_space()
+    k, s = _kalman_gain(a, h, q, r)
+    # x_{k+1|k} = A (I - K H) x_{k|k-1} + A K POL_k; e_k = POL_k - H x_{k|k-1}
+    ident = np.eye(a.shape[0])
+    num, den = ss2tf(a @ (ident - k @ h), a @ k, -h, np.ones((1, 1)))
+    return lfilter(num[0], den, pol), s
+
+
+def _neg_log_likelihood(model: VibrationModel, pol: np.ndarray, skip: int) -> float:
+    try:
+        e, s = _innovations(model, pol)
+    except (LinAlgError, ValueError):
+        return np.inf
+    e = e[skip:]
+    with np.errstate(over="ignore", invalid="ignore"):  # a diverging trial model: an infinite cost
+        cost = float(np.sum(e ** 2) / s + e.size * np.log(s))
+    return cost if np.isfinite(cost) else np.inf
+
+
+def noise_floor_psd(f_hz, psd) -> np.ndarray:
+    """White-noise level of one-sided PSDs (F, K): their median over the top of the band."""
+    f_hz = np.asarray(f_hz)
+    band = (f_hz >= _NOISE_BAND[0] * f_hz[-1]) & (f_hz <= _NOISE_BAND[1] * f_hz[-1])
+    return np.median(psd[band], axis=0)
+
+
+def pol_psd(pol_m, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
+    """Welch one-sided PSDs of POL telemetry (N, K): ``f_hz`` (F,), ``psd`` (F, K) [m^2/Hz]."""
+    pol = _as_modes(pol_m)
+    nperseg = min(pol.shape[0], int(2 ** np.round(np.log2(_PSD_SEGMENT_S * rate_hz))))
+    return welch(pol, fs=rate_hz, nperseg=nperseg, axis=0, detrend="constant")
+
+
+def identify_vibration_model(pol_m, rate_hz: float, max_lines: int = 2) -> VibrationModel:
+    """One mode's :class:`VibrationModel` from its POL telemetry (N,).
+
+    Lines: the up-to-``max_lines`` strongest peaks of the Welch PSD standing
+    ``_LINE_PROMINENCE`` times over its running median. Then every parameter
+    (continuum pole and excitation, each line's frequency, damping and
+    excitation, the noise) by maximum likelihood of the steady-state Kalman
+    innovations (Nelder-Mead on their logarithms), from moment estimates.
+
+    Raises
+    ------
+    ValueError
+        For too short or non-finite telemetry.
+    """
+    pol = _as_modes(pol_m)
+    if pol.shape[1] != 1:
+        raise ValueError(f"identify_vibration_model takes one mode, got {pol.shape[1]}")
+    pol = pol[:, 0] - pol[:, 0].mean()
+    if pol.size < _MIN_IDENTIFY_FRAMES:
+        raise ValueError(f"{pol.size} frames of telemetry: at least {_MIN_IDENTIFY_FRAMES} needed to identify a model")
+    variance = float(pol.var())
+    if not variance > 0:
+        raise ValueError("POL telemetry has no variance")
+    f_hz, psd = pol_psd(pol, rate_hz)
+    psd = psd[:, 0]
+    noise_var = max(float(noise_floor_psd(f_hz, psd[:, None])[0]) * rate_hz / 2, 1e-6 * variance)
+    continuum = median_filter(psd, size=9, mode="nearest")
+    df = f_hz[1] - f_hz[0]
+    peaks, _ = find_peaks(psd / np.maximum(continuum, 1e-300), height=_LINE_PROMINENCE)
+    peaks = [p for p in peaks if 2 * df < f_hz[p] < 0.95 * f_hz[-1]]
+    peaks = sorted(peaks, key=lambda p: (psd[p] - continuum[p]), reverse=True)[:max_lines]
+    lines = [float(f_hz[p]) for p in sorted(peaks)]
+    lag1 = float(np.dot(pol[1:], pol[:-1]) / np.dot(pol, pol))
+    rho0 = float(np.clip(lag1, 0.5, 0.999))
+
+    def unpack(x):
+        n = len(lines)
+        rho = 1.0 / (1.0 + np.exp(-x[0]))
+        return VibrationModel(rate_hz, rho, float(np.exp(x[1])), tuple(float(np.exp(v)) for v in x[3:3 + n]),
+                              tuple(float(np.exp(v)) for v in x[3 + n:3 + 2 * n]),
+                              tuple(float(np.exp(v)) for v in x[3 + 2 * n:]), float(np.exp(x[2])))
+
+    x0 = [np.log(rho0 / (1 - rho0)), np.log(max(variance * (1 - rho0 ** 2), 1e-30)), np.log(noise_var)]
+    x0 += [np.log(f) for f in lines] + [np.log(0.02)] * len(lines)
+    x0 += [np.log(max(variance * 1e-3, 1e-30))] * len(lines)
+    skip = min(pol.size // 10, 100)
+    result = minimize(lambda x: _neg_log_likelihood(unpack(x), pol, skip), np.array(x0), method="Nelder-Mead",
+                      options={"maxiter": 300 * len(x0), "xatol": 1e-4, "fatol": 1e-6 * pol.size})
+    model = unpack(result.x)
+    if not np.isfinite(_neg_log_likelihood(model, pol, skip)):
+        raise ValueError("no vibration model fits this telemetry (the likelihood is not finite)")
+    return model
+
+
+def lqg_controller(model: VibrationModel, loop: LoopModel) -> tuple[np.ndarray, np.ndarray]:
+    """Steady-state LQG controller from POL for one mode: ``(num, den)`` of ``C = (N/D) POL``, ascending z^-1.
+
+    The regulator's state is the disturbance model's plus the commands still to
+    land (``len(plant) - 2`` of them): the frame residual
+    ``r_{k+1} = H x_{k+1} - sum_j p_j C_{k+1-j}`` is a linear function of it and of
+    ``C_k``, and its variance is the LQ cost. The estimator is the Kalman filter
+    of the model on POL.
+    """
+    if not np.isclose(model.rate_hz, loop.rate_hz):
+        raise ValueError(f"model identified at {model.rate_hz} Hz, loop at {loop.rate_hz} Hz")
+    a, h, q, r = model.state_space()
+    n = a.shape[0]
+    plant = loop.discrete_plant()
+    m = plant.size - 1  # the oldest command still landing is C_{k+1-m}: m - 1 past commands in the state
+    hist = m - 1
+    big_a = np.zeros((n + hist, n + hist))
+    big_a[:n, :n] = a
+    for i in range(1, hist):
+        big_a[n + i, n + i - 1] = 1.0
+    big_b = np.zeros((n + hist, 1))
+    if hist:
+        big_b[n, 0] = 1.0
+    cost_row = np.concatenate([h @ a, -plant[2:][None, :]], axis=1) if hist else h @ a
+    d = -plant[1]
+    q_lq = cost_row.T @ cost_row
+    s_lq = cost_row.T * d
+    r_lq = np.array([[d ** 2 + _COMMAND_WEIGHT * float(plant @ plant)]])
+    p_lq = solve_discrete_are(big_a, big_b, q_lq, r_lq, s=s_lq)
+    gain = solve(r_lq + big_b.T @ p_lq @ big_b, big_b.T @ p_lq @ big_a + s_lq.T)
+    k_f, _ = _kalman_gain(a, h, q, r)
+    k_x, k_h = gain[:, :n], gain[:, n:]
+    ident = np.eye(n)
+    filt = ident - k_f @ h
+    # State [x_{k|k-1}; C_{k-1} .. C_{k-hist}], input POL_k, output C_k = -K [x_{k|k}; history].
+    c_out = np.concatenate([-k_x @ filt, -k_h], axis=1)
+    d_out = -k_x @ k_f
+    ac = np.zeros((n + hist, n + hist))
+    bc = np.zeros((n + hist, 1))
+    ac[:n, :n] = a @ filt
+    bc[:n] = a @ k_f
+    if hist:
+        ac[n] = c_out[0]
+        bc[n] = d_out[0]
+        for i in range(1, hist):
+            ac[n + i, n + i - 1] = 1.0
+    num, den = ss2tf(ac, bc, c_out, d_out)
+    return num[0], den
+
+
+def reoptimise_integrator(pol_m, loop: LoopModel) -> np.ndarray:
+    """Integrator gains (K,) re-optimised on the disturbance and noise PSDs estimated from POL.
+
+    The POL PSD is the boxcar-averaged disturbance's plus the white WFS noise's:
+    the noise level is the PSD's floor at the top of the band, the disturbance PSD
+    what is left divided by ``|H_WFS|^2``, with nothing above Nyquist. The
+    optimiser is the one the analytic model uses (``optimize_integrator``).
+    """
+    f_hz, psd = pol_psd(pol_m, loop.rate_hz)
+    noise_psd = noise_floor_psd(f_hz, psd)
+    disturbance = np.clip(psd - noise_psd[None, :], 0.0, None) / np.abs(wfs_tf(f_hz, loop.period_s))[:, None] ** 2
+    model = ResidualModel(f_hz, disturbance.T, loop, above_nyquist="zero")
+    return optimize_integrator(model, noise_psd).gains
+
+
+@dataclass(frozen=True)
+class LearningConfig:
+    """What a learner fits and from how much telemetry.
+
+    Attributes
+    ----------
+    kind : one of :data:`LEARNED_KINDS`
+    window_frames : int
+        Telemetry rows a fit uses (the most recent).
+    predictor_order : int
+        Taps of the POL predictor per mode.
+    predictor_regularisation : float
+        Its ridge weight (relative).
+    max_lines : int
+        Lines per mode in the LQG's model.
+    """
+
+    kind: str
+    window_frames: int
+    predictor_order: int = 10
+    predictor_regularisation: float = 1e-3
+    max_lines: int = 2
+
+    def __post_init__(self):
+        if self.kind not in LEARNED_KINDS:
+            raise ValueError(f"learned controller kind must be one of {LEARNED_KINDS}, got {self.kind!r}")
+
+
+def learn_controller(config: LearningConfig, pol_m, loop: LoopModel) -> tuple[np.ndarray, np.ndarray]:
+    """Per-mode ``(a, b)`` of the RTC's recursion, learned from POL telemetry (N, K).
+
+    Raises
+    ------
+    ValueError
+        When the telemetry does not allow the fit (too short, non-finite, no model fits).
+    """
+    pol = _as_modes(pol_m)
+    plant = loop.discrete_plant()
+    if config.kind == "learned_predictor":
+        h = fit_pol_predictor(pol, loop, config.predictor_order, config.predictor_regularisation)
+        return pol_controller_to_arma(h, np.ones((h.shape[0], 1)), plant)
+    if config.kind == "adaptive_integrator":
+        gains = reoptimise_integrator(pol, loop)
+        # A gain of 0 leaves its mode open (no recursion), as ControllerSet.bank does.
+        return gains[:, None], (gains > 0).astype(float)[:, None]
+    pairs = [lqg_controller(identify_vibration_model(pol[:, mode], loop.rate_hz, config.max_lines), loop)
+             for mode in range(pol.shape[1])]
+    width = max(max(len(n), len(d)) for n, d in pairs)
+    num = np.zeros((len(pairs), width))
+    den = np.zeros((len(pairs), width))
+    for mode, (n_m, d_m) in enumerate(pairs):
+        num[mode, :len(n_m)] = n_m
+        den[mode, :len(d_m)] = d_m
+    return pol_controller_to_arma(num, den, plant)

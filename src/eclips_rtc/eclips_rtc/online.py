@@ -1,0 +1,142 @@
+"""Learning a controller while the loop runs, and handing it to the RTC between two frames.
+
+:class:`OnlineLearner` is told of every processed frame. Every ``update_frames``
+frames, once the telemetry holds ``min_frames``, it fits a controller on the most
+recent window (``learning.learn_controller``) and checks its closed loop with the
+project's pole check (``ArmaBank`` with the loop model). The RTC takes the
+outcome at the start of a later frame (:meth:`OnlineLearner.take`): a checked
+controller is swapped in, continuing from the loop's past; a refused one is
+reported, and the controllers in use stay.
+
+Where the fit runs:
+
+- ``background=False`` (lockstep): in the caller's thread, at the frame it is due;
+  simulated time stops meanwhile, so a run is reproducible bit for bit.
+- ``background=True`` (real time): in a worker *process* (the fit is Python and
+  numpy work of up to seconds, which in a thread would take the GIL from the
+  frames); frames go on with the current controllers until the result is there,
+  and no new fit starts while one runs.
+"""
+from __future__ import annotations
+
+import multiprocessing
+import threading
+from concurrent.futures import Future, ProcessPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from .controllers import ArmaBank
+from .learning import LearningConfig, learn_controller
+from .telemetry import PolTelemetry
+from .transfer import LoopModel
+
+
+@dataclass(frozen=True)
+class Update:
+    """The outcome of one fit: ``bank`` to swap in, or ``refused`` with why (``bank`` None)."""
+
+    fit_index: int
+    frames_used: int
+    bank: ArmaBank | None
+    refused: str = ""
+
+
+def fit_and_check(config: LearningConfig, pol_m: np.ndarray, loop: LoopModel, fit_index: int) -> Update:
+    """One fit and its pole check; any fault of the fit or of its result is a refusal (never raises)."""
+    try:
+        a, b = learn_controller(config, pol_m, loop)
+        bank = ArmaBank(a, b, loop=loop)
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+        return Update(fit_index, pol_m.shape[0], None, f"{type(exc).__name__}: {exc}")
+    return Update(fit_index, pol_m.shape[0], bank)
+
+
+class OnlineLearner:
+    """Periodic fits of a learned controller from a :class:`PolTelemetry`.
+
+    Parameters
+    ----------
+    config : LearningConfig
+    loop : LoopModel
+    update_frames : int
+        Processed frames between two fits, >= 1.
+    min_frames : int
+        Telemetry rows before the first fit, >= 1.
+    background : bool
+        Fit in a worker process (real time) instead of the caller's thread (lockstep).
+    fit : callable, optional
+        ``fit(config, pol_m, loop, fit_index) -> Update``, :func:`fit_and_check` by default
+        (a module-level function: a worker process pickles it).
+    """
+
+    def __init__(self, config: LearningConfig, loop: LoopModel, update_frames: int, min_frames: int,
+                 background: bool, fit=fit_and_check):
+        if update_frames < 1 or min_frames < 1:
+            raise ValueError(f"update_frames and min_frames must be >= 1, got {update_frames}, {min_frames}")
+        self.config = config
+        self.loop = loop
+        self.update_frames = int(update_frames)
+        self.min_frames = int(min_frames)
+        self._fit = fit
+        self._since = 0
+        self._fits = 0
+        self._lock = threading.Lock()
+        self._ready: Update | None = None
+        self._generation = 0
+        self._running: Future | None = None
+        self._pool = (ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+                      if background else None)
+
+    @property
+    def fits_started(self) -> int:
+        return self._fits
+
+    def frame(self, telemetry: PolTelemetry) -> None:
+        """One more processed frame in ``telemetry``: start a fit when one is due."""
+        self._since += 1
+        if self._since < self.update_frames or telemetry.count < self.min_frames:
+            return
+        if self._running is not None and not self._running.done():
+            return
+        self._since = 0
+        self._fits += 1
+        pol_m = telemetry.pol_m(self.config.window_frames)
+        if self._pool is None:
+            self._deliver(self._fit(self.config, pol_m, self.loop, self._fits))
+            return
+        generation = self._generation
+        self._running = self._pool.submit(self._fit, self.config, pol_m, self.loop, self._fits)
+        self._running.add_done_callback(lambda future: self._on_done(future, generation))
+
+    def _on_done(self, future: Future, generation: int) -> None:
+        if future.cancelled():
+            return
+        exc = future.exception()
+        if exc is not None:  # the worker itself failed (e.g. killed): a refusal, the loop goes on
+            self._deliver(Update(self._fits, 0, None, f"fit worker failed: {type(exc).__name__}: {exc}"), generation)
+        else:
+            self._deliver(future.result(), generation)
+
+    def _deliver(self, update: Update, generation: int | None = None) -> None:
+        with self._lock:
+            # A fit on telemetry from before a restart is not the loop's any more.
+            if generation is None or generation == self._generation:
+                self._ready = update
+
+    def take(self) -> Update | None:
+        """The outcome of the last finished fit not taken yet (None if none)."""
+        with self._lock:
+            update, self._ready = self._ready, None
+        return update
+
+    def restart(self) -> None:
+        """The telemetry was reset: count the update period again from now; drop an outcome not taken."""
+        self._since = 0
+        with self._lock:
+            self._ready = None
+            self._generation += 1
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
