@@ -276,11 +276,24 @@ def identify_vibration_model(pol_m, rate_hz: float, max_lines: int = 2) -> Vibra
                               tuple(float(np.exp(v)) for v in x[3 + 2 * n:]), float(np.exp(x[2])))
 
     x0 = [np.log(rho0 / (1 - rho0)), np.log(max(variance * (1 - rho0 ** 2), 1e-30)), np.log(noise_var)]
-    x0 += [np.log(f) for f in lines] + [np.log(0.02)] * len(lines)
-    x0 += [np.log(max(variance * 1e-3, 1e-30))] * len(lines)
+    zeta0 = 0.02
+    x0 += [np.log(f) for f in lines] + [np.log(zeta0)] * len(lines)
+    for p in sorted(peaks):
+        # The line's variance: its PSD over the continuum, within 3 bins; the oscillator's
+        # excitation that gives it (stationary variance of an AR(2) process).
+        near = slice(max(p - 3, 0), p + 4)
+        line_var = max(float(np.sum(psd[near] - continuum[near]) * df), 1e-6 * variance)
+        r = np.exp(-2 * np.pi * zeta0 * f_hz[p] / rate_hz)
+        a1, a2 = 2 * r * np.cos(2 * np.pi * f_hz[p] / rate_hz), -r ** 2
+        x0.append(np.log(line_var * (1 + a2) * ((1 - a2) ** 2 - a1 ** 2) / (1 - a2)))
     skip = min(pol.size // 10, 100)
+    # Simplex steps: a factor of ~1.6 on the variances, damping and pole odds, but a quarter of
+    # a PSD bin on each line frequency (a larger step leaves a narrow line's likelihood peak).
+    steps = [0.5, 0.5, 0.5] + [0.25 * df / f for f in lines] + [0.5] * (2 * len(lines))
+    simplex = np.vstack([x0, np.array(x0) + np.diag(steps)])
     result = minimize(lambda x: _neg_log_likelihood(unpack(x), pol, skip), np.array(x0), method="Nelder-Mead",
-                      options={"maxiter": 300 * len(x0), "xatol": 1e-4, "fatol": 1e-6 * pol.size})
+                      options={"maxiter": 300 * len(x0), "xatol": 1e-5, "fatol": 1e-6 * pol.size,
+                               "initial_simplex": simplex})
     model = unpack(result.x)
     if not np.isfinite(_neg_log_likelihood(model, pol, skip)):
         raise ValueError("no vibration model fits this telemetry (the likelihood is not finite)")
