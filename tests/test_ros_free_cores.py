@@ -17,7 +17,7 @@ import pytest
 CORE_MODULES = {
     "eclips_common": ("param_file", "table1", "share", "scheduler", "timing_log", "isolation", "watchdog"),
     "eclips_wfs": ("zwfs", "detector", "calibration", "calibrate", "noise", "photometry", "sensor"),
-    "eclips_rtc": ("transfer", "controllers", "optimize", "rtc", "safety"),
+    "eclips_rtc": ("transfer", "controllers", "optimize", "rtc", "safety", "telemetry", "learning", "online"),
     "eclips_dm": ("dm", "driver", "state"),
     "eclips_disturbance": ("synthetic", "pca", "pupil", "replay", "bags", "importer", "cli"),
     "eclips_analysis": ("analytic", "analytic_sweeps", "contrast_model", "coronagraph", "aplc_design",

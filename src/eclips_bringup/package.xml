@@ -7,6 +7,7 @@
   <maintainer email="dev@example.com">ECLIPS developers</maintainer>
   <license>BSD-3-Clause</license>
 
+  <exec_depend>python3-numpy</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
   <!-- launch/loop.launch.py; the PyPI wheels of this workspace have no launch (README). -->
