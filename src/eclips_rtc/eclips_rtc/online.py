@@ -20,6 +20,7 @@ Where the fit runs:
 from __future__ import annotations
 
 import multiprocessing
+import os
 import threading
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass
@@ -42,6 +43,10 @@ class Update:
     refused: str = ""
 
 
+def _import_learning() -> None:
+    """The worker's first job, at start: the fitting code imported (this module's imports) before any fit."""
+
+
 def fit_and_check(config: LearningConfig, pol_m: np.ndarray, loop: LoopModel, fit_index: int) -> Update:
     """One fit and its pole check; any fault of the fit or of its result is a refusal (never raises)."""
     try:
@@ -50,6 +55,14 @@ def fit_and_check(config: LearningConfig, pol_m: np.ndarray, loop: LoopModel, fi
     except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
         return Update(fit_index, pol_m.shape[0], None, f"{type(exc).__name__}: {exc}")
     return Update(fit_index, pol_m.shape[0], bank)
+
+
+# The worker's niceness: its imports and fits yield the cores to the loop's threads.
+_WORKER_NICENESS = 10
+
+
+def _start_worker() -> None:
+    os.nice(_WORKER_NICENESS)
 
 
 class OnlineLearner:
@@ -85,8 +98,13 @@ class OnlineLearner:
         self._ready: Update | None = None
         self._generation = 0
         self._running: Future | None = None
-        self._pool = (ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
-                      if background else None)
+        self._pool = None
+        if background:
+            # Started now, before the loop closes: spawning the worker and its imports (about
+            # 2 s) inside a frame callback stalled a real-time loop by 83 ms (bench_controller_swap).
+            self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=_start_worker)
+            self._pool.submit(_import_learning)
 
     @property
     def fits_started(self) -> int:
@@ -138,5 +156,6 @@ class OnlineLearner:
             self._generation += 1
 
     def close(self) -> None:
+        """Stop the worker (waits for a fit in progress: a worker left behind leaks its semaphores)."""
         if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool.shutdown(wait=True, cancel_futures=True)
