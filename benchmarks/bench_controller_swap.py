@@ -19,8 +19,8 @@ each frame's events (``time_log_dir``, as in ``bench_loop.py``). For each run it
   from the record in any swap's window (late frames are reported, not judged).
 
 The frames never applied anywhere (lost or skipped; time logs) are listed with their time since the first frame, to
-tell whether they go with the swaps or with the worker's fits (the first fit also starts the
-worker process).
+tell whether they go with the swaps or with the worker's fits (the worker process starts with
+the RTC, before the loop closes).
 
     ./eclips exec python benchmarks/bench_controller_swap.py                 # 2 x 30 s
     ./eclips exec python benchmarks/bench_controller_swap.py --duration-s 10 --learning lqg
