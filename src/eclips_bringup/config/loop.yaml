@@ -88,7 +88,7 @@ rtc:
     learning_window_s: 10.0         # telemetry a fit uses, the most recent
     learning_min_window_s: 2.0      # telemetry before the first fit
     predictor_order: 10
-    predictor_regularisation: 1.0e-3
+    predictor_regularisation: -1.0  # ridge weight; -1 = chosen by cross-validation on the window
     lqg_max_lines: 2
 dm:
   ros__parameters:

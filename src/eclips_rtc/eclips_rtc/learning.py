@@ -7,8 +7,9 @@ swap between frames and the analytic model (``transfer.py``) apply to them as to
 the optimised integrators and ARMA(2,2):
 
 - :func:`fit_pol_predictor`: a linear predictor on POL, ``C_k = sum_i h_i POL_{k-i}``,
-  fitted by ridge least squares to minimise the frame residual it would leave
-  over the telemetry window (the data-driven predictive control of CACAO);
+  fitted by ridge least squares (weight cross-validated on the window) to minimise the
+  frame residual it would leave over the telemetry window (the data-driven predictive
+  control of CACAO);
 - :func:`identify_vibration_model` and :func:`lqg_controller`: a damped oscillator
   per identified line plus a first-order continuum, identified by maximum
   likelihood (prediction error) from POL; steady-state Kalman filter and LQ
@@ -47,6 +48,8 @@ _LINE_PROMINENCE = 8.0
 # Regulator's weight on the command [relative to the plant's], only to keep the LQ problem regular:
 # the delay makes the cost independent of the command computed this frame.
 _COMMAND_WEIGHT = 1e-6
+#: Candidate ridge weights of the cross-validated predictor (relative to the regressors' mean power).
+RIDGE_GRID = np.logspace(-4, 2, 13)
 # Telemetry rows below which a vibration model is not identified (a few periods of the slowest lines).
 _MIN_IDENTIFY_FRAMES = 128
 
@@ -94,7 +97,36 @@ def pol_controller_to_arma(num, den, plant) -> tuple[np.ndarray, np.ndarray]:
     return num.copy(), b
 
 
-def fit_pol_predictor(pol_m, loop: LoopModel, order: int, regularisation: float) -> np.ndarray:
+def _ridge(x: np.ndarray, y: np.ndarray, weight: float) -> np.ndarray:
+    normal = x.T @ x
+    scale = np.trace(normal) / x.shape[1]
+    return solve(normal + weight * scale * np.eye(x.shape[1]), x.T @ y, assume_a="pos")
+
+
+def _cross_validation_errors(x: np.ndarray, y: np.ndarray, folds: int) -> np.ndarray:
+    """Error of each ridge weight of :data:`RIDGE_GRID` on contiguous held-out folds.
+
+    The held-out target ``POL_k`` carries the WFS noise, which adds the same
+    variance to every candidate's error: the comparison is unbiased.
+    """
+    edges = np.linspace(0, y.size, folds + 1).astype(int)
+    errors = np.zeros(RIDGE_GRID.size)
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        train = np.ones(y.size, bool)
+        train[lo:hi] = False
+        for i, weight in enumerate(RIDGE_GRID):
+            errors[i] += np.sum((y[lo:hi] - x[lo:hi] @ _ridge(x[train], y[train], weight)) ** 2)
+    return errors
+
+
+def _controller_radius(h: np.ndarray, plant: np.ndarray) -> float:
+    """Largest pole modulus of the RTC recursion of the POL predictor ``h`` (1-D)."""
+    _, b = pol_controller_to_arma(h[None, :], [[1.0]], plant)
+    return float(np.max(np.abs(np.roots(np.concatenate([[1.0], -b[0]])))))
+
+
+def fit_pol_predictor(pol_m, loop: LoopModel, order: int, regularisation: float | None = None,
+                      folds: int = 5) -> np.ndarray:
     """Per-mode FIR predictor on POL minimising the frame residual over the telemetry.
 
     With ``C_k = sum_i h_i POL_{k-i}`` the frame residual is
@@ -109,8 +141,14 @@ def fit_pol_predictor(pol_m, loop: LoopModel, order: int, regularisation: float)
     loop : LoopModel
     order : int
         Taps per mode, >= 1.
-    regularisation : float
-        Ridge weight relative to the mean diagonal of the normal matrix, >= 0.
+    regularisation : float or None
+        Ridge weight relative to the regressors' mean power, >= 0; None: chosen per
+        mode among :data:`RIDGE_GRID` by ``folds``-fold cross-validation on contiguous
+        blocks of the window (the best one whose recursion is stable). A faint star's POL is mostly noise, and a weight right
+        for a bright star then fits the noise (sample B at M_V 6, 100 Hz, 10 taps fitted
+        on 10 s: 10.8 pm rms on the next 10 s with a weight of 1e-3, 9.9 pm cross-validated).
+    folds : int
+        Folds of the cross-validation, >= 2.
 
     Returns
     -------
@@ -119,13 +157,15 @@ def fit_pol_predictor(pol_m, loop: LoopModel, order: int, regularisation: float)
     Raises
     ------
     ValueError
-        Too little telemetry for the order, bad order or regularisation, non-finite POL.
+        Too little telemetry for the order, bad order, regularisation or folds, non-finite POL.
     """
     pol = _as_modes(pol_m)
     if order < 1:
         raise ValueError(f"order must be >= 1, got {order}")
-    if not np.isfinite(regularisation) or regularisation < 0:
-        raise ValueError(f"regularisation must be finite and >= 0, got {regularisation}")
+    if regularisation is not None and (not np.isfinite(regularisation) or regularisation < 0):
+        raise ValueError(f"regularisation must be None, or finite and >= 0, got {regularisation}")
+    if folds < 2:
+        raise ValueError(f"folds must be >= 2, got {folds}")
     plant = loop.discrete_plant()
     first = order + plant.size - 1
     if pol.shape[0] < first + 4 * order:
@@ -136,11 +176,21 @@ def fit_pol_predictor(pol_m, loop: LoopModel, order: int, regularisation: float)
     h = np.zeros((pol.shape[1], order))
     for mode in range(pol.shape[1]):
         x = z[rows[:, None] - np.arange(order)[None, :], mode]
-        normal = x.T @ x
-        ridge = regularisation * np.trace(normal) / order
-        if not np.trace(normal) > 0:
+        y = pol[rows, mode]
+        if not np.trace(x.T @ x) > 0:
             continue  # a mode with no signal is left open
-        h[mode] = solve(normal + ridge * np.eye(order), x.T @ pol[rows, mode], assume_a="pos")
+        if regularisation is not None:
+            h[mode] = _ridge(x, y, regularisation)
+            continue
+        # The best cross-validated weight whose recursion has no pole outside the unit circle
+        # (the pole check refuses those: with a small weight a predictor of a slow signal can
+        # extrapolate, a DC gain over 1); else the strongest weight, for the check to judge.
+        for i in np.argsort(_cross_validation_errors(x, y, folds), kind="stable"):
+            h[mode] = _ridge(x, y, RIDGE_GRID[i])
+            if _controller_radius(h[mode], plant) <= 1.0:
+                break
+        else:
+            h[mode] = _ridge(x, y, RIDGE_GRID[-1])
     return h
 
 
@@ -376,8 +426,8 @@ class LearningConfig:
         Telemetry rows a fit uses (the most recent).
     predictor_order : int
         Taps of the POL predictor per mode.
-    predictor_regularisation : float
-        Its ridge weight (relative).
+    predictor_regularisation : float or None
+        Its ridge weight (relative); None: cross-validated (``fit_pol_predictor``).
     max_lines : int
         Lines per mode in the LQG's model.
     """
@@ -385,7 +435,7 @@ class LearningConfig:
     kind: str
     window_frames: int
     predictor_order: int = 10
-    predictor_regularisation: float = 1e-3
+    predictor_regularisation: float | None = None
     max_lines: int = 2
 
     def __post_init__(self):

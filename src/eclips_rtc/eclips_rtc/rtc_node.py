@@ -94,8 +94,8 @@ PARAMS = [
           min_value=0.01, max_value=600.0),
     Param("predictor_order", 10, "learned_predictor: taps of the POL predictor per mode", min_value=1,
           max_value=200),
-    Param("predictor_regularisation", 1e-3, "learned_predictor: ridge weight, relative to the mean power of "
-          "its regressors", min_value=0.0, max_value=1e3),
+    Param("predictor_regularisation", -1.0, "learned_predictor: ridge weight, relative to the mean power of "
+          "its regressors; -1 = chosen by cross-validation on the window", min_value=-1.0, max_value=1e3),
     Param("lqg_max_lines", 2, "lqg: vibration lines identified per mode", min_value=0, max_value=5),
     RECORDED,
 ]
@@ -158,7 +158,8 @@ class RtcNode(LoopNode):
                                  f"learning_window_s ({p['learning_window_s']} s)")
         window_frames = max(int(round(p["learning_window_s"] * p["rate_hz"])), loop.discrete_plant().size)
         config = LearningConfig(p["controller"], window_frames, p["predictor_order"],
-                                p["predictor_regularisation"], p["lqg_max_lines"])
+                                None if p["predictor_regularisation"] < 0 else p["predictor_regularisation"],
+                                p["lqg_max_lines"])
         learner = OnlineLearner(config, loop, update_frames=max(1, int(round(p["learning_update_period_s"]
                                                                              * p["rate_hz"]))),
                                 min_frames=max(1, int(round(p["learning_min_window_s"] * p["rate_hz"]))),
