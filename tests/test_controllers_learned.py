@@ -323,3 +323,54 @@ def test_realtime_learned_predictor_fits_in_the_worker_and_swaps(root):
     # In real time the fits run in a worker process the RTC's learner spawned (multiprocessing "spawn"):
     # the loop's only child process that runs multiprocessing's spawn_main.
     assert len(workers) == 1, workers
+
+
+# -- 5. a frozen learned controller against the analytic model ---------------------------------------
+
+FROZEN = {"learning_update_period_s": 10.0, "learning_window_s": 10.0, "learning_min_window_s": 10.0,
+          "learning_max_fits": 1}
+FIT_FRAMES = int(FROZEN["learning_window_s"] * RATE_HZ)
+# One fit on the first 10 s, swapped in at frame 1000; 1 s to settle, then one full period of the
+# 20 s replayed series (the model's PSDs are its periodogram: exact over a whole period).
+FROZEN_S = FROZEN["learning_window_s"] + 1.0 + SMALL["series_duration_s"]
+
+
+@pytest.mark.parametrize("kind", ["learned_predictor", "lqg"])
+def test_a_frozen_learned_controller_matches_the_sampled_loop_model_per_mode(root, kind):
+    """Emulated residual of each controlled mode within 15 % of the analytic model for the learned coefficients.
+
+    The coefficients are fitted again here from the recorded telemetry of the fit's window
+    (the same function on the same numbers as the RTC), then fed to the sampled-loop model of
+    ``eclips_analysis.emulator_model`` with the run's basis, calibration and noise.
+    """
+    from eclips_analysis.emulator_model import predict_run
+    from eclips_disturbance.pca import PcaBasis
+    from eclips_rtc.learning import LearningConfig, learn_controller
+    from eclips_rtc.rtc import ControllerSet
+    from eclips_wfs.calibration import Calibration
+
+    params_file = _prepare(root, f"frozen_{kind}", duration_s=FROZEN_S, learning=kind, rtc=FROZEN)
+    _finished(_run(params_file, timeout_s=600))
+    run = load_run(params_file.parent / "bag")
+    updates = _controller_updates(run)
+    assert len(updates) == 1 and f"swapped in at WFS frame {FIT_FRAMES}" in updates[0], updates
+    params = yaml.safe_load(params_file.read_text())
+    rtc = params["rtc"]["ros__parameters"]
+    pol = run.records["pseudo_open_loop"]
+    assert pol.frame_index[:FIT_FRAMES].tolist() == list(range(FIT_FRAMES))
+    loop = LoopModel(RATE_HZ, params["/**"]["ros__parameters"]["delay_frames"])
+    config = LearningConfig(kind, FIT_FRAMES, rtc["predictor_order"], None, rtc["lqg_max_lines"])
+    a, b = learn_controller(config, pol.coefficients_m[:FIT_FRAMES], loop)
+    basis = PcaBasis.load(params["/**"]["ros__parameters"]["basis_file"])
+    calibration = Calibration.load(rtc["calibration_file"])
+    controllers = ControllerSet("predictive", a, b, basis.basis_id, RATE_HZ, loop.delay_frames)
+    predicted = predict_run(basis, calibration, controllers, SMALL["magnitude_v"])[:a.shape[0]]
+    residual = run.records["residual"]
+    period = int(SMALL["series_duration_s"] * RATE_HZ)
+    keep = residual.frame_index >= residual.frame_index[-1] + 1 - period
+    assert keep.sum() == period and residual.frame_index[keep][0] >= FIT_FRAMES + RATE_HZ
+    measured = residual.coefficients_m[keep, :a.shape[0]].var(axis=0)
+    ratio = measured / predicted
+    print(f"\n{kind}: measured / predicted per mode {np.round(ratio, 3).tolist()}; "
+          f"total {measured.sum() / predicted.sum():.3f}")
+    assert np.all(np.abs(ratio - 1.0) < 0.15), ratio

@@ -161,6 +161,13 @@ def test_an_unstable_update_is_refused_and_the_schedule_holds():
             outcomes.append((k, update))
     assert [k for k, _ in outcomes] == [29, 39, 49, 59]
     assert all(u.bank is None and "unstable" in u.refused for _, u in outcomes)
+    # learning_max_fits: after two fits the controller in use stays.
+    frozen = OnlineLearner(LearningConfig("learned_predictor", 100), loop, update_frames=10, min_frames=30,
+                           background=False, fit=unstable_fit, max_fits=2)
+    for _ in range(80):
+        telemetry.add(np.full(2, 1e-12), np.zeros(2))
+        frozen.frame(telemetry)
+    assert frozen.fits_started == 2
 
 
 def test_fit_faults_are_refusals_not_crashes():

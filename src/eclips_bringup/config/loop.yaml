@@ -87,6 +87,7 @@ rtc:
     learning_update_period_s: 2.0   # between two fits (simulated time in lockstep)
     learning_window_s: 10.0         # telemetry a fit uses, the most recent
     learning_min_window_s: 2.0      # telemetry before the first fit
+    learning_max_fits: 0            # then the controller in use stays (frozen); 0 = no limit
     predictor_order: 10
     predictor_regularisation: -1.0  # ridge weight; -1 = chosen by cross-validation on the window
     lqg_max_lines: 2

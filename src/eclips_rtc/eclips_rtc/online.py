@@ -78,19 +78,22 @@ class OnlineLearner:
         Telemetry rows before the first fit, >= 1.
     background : bool
         Fit in a worker process (real time) instead of the caller's thread (lockstep).
+    max_fits : int
+        Fits after which the controller in use stays (frozen); 0 = no limit.
     fit : callable, optional
         ``fit(config, pol_m, loop, fit_index) -> Update``, :func:`fit_and_check` by default
         (a module-level function: a worker process pickles it).
     """
 
     def __init__(self, config: LearningConfig, loop: LoopModel, update_frames: int, min_frames: int,
-                 background: bool, fit=fit_and_check):
+                 background: bool, fit=fit_and_check, max_fits: int = 0):
         if update_frames < 1 or min_frames < 1:
             raise ValueError(f"update_frames and min_frames must be >= 1, got {update_frames}, {min_frames}")
         self.config = config
         self.loop = loop
         self.update_frames = int(update_frames)
         self.min_frames = int(min_frames)
+        self.max_fits = int(max_fits)
         self._fit = fit
         self._since = 0
         self._fits = 0
@@ -114,6 +117,8 @@ class OnlineLearner:
         """One more processed frame in ``telemetry``: start a fit when one is due."""
         self._since += 1
         if self._since < self.update_frames or telemetry.count < self.min_frames:
+            return
+        if self.max_fits and self._fits >= self.max_fits:
             return
         if self._running is not None and not self._running.done():
             return

@@ -92,6 +92,8 @@ PARAMS = [
           max_value=600.0),
     Param("learning_min_window_s", 2.0, "telemetry before the first fit [s]; <= learning_window_s",
           min_value=0.01, max_value=600.0),
+    Param("learning_max_fits", 0, "fits after which the learned controller in use stays (frozen); 0 = no limit",
+          min_value=0, max_value=1_000_000),
     Param("predictor_order", 10, "learned_predictor: taps of the POL predictor per mode", min_value=1,
           max_value=200),
     Param("predictor_regularisation", -1.0, "learned_predictor: ridge weight, relative to the mean power of "
@@ -163,7 +165,7 @@ class RtcNode(LoopNode):
         learner = OnlineLearner(config, loop, update_frames=max(1, int(round(p["learning_update_period_s"]
                                                                              * p["rate_hz"]))),
                                 min_frames=max(1, int(round(p["learning_min_window_s"] * p["rate_hz"]))),
-                                background=p["timing"] == "realtime")
+                                background=p["timing"] == "realtime", max_fits=p["learning_max_fits"])
         return PolTelemetry(loop, num_modes, window_frames), learner
 
     def _take_update(self, frame_index: int) -> None:
