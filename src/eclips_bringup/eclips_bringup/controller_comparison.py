@@ -31,6 +31,7 @@ import re
 from pathlib import Path
 
 import numpy as np
+from scipy.signal import welch
 
 from eclips_analysis.analyze import build_contrast_model
 from eclips_analysis.loop_events import EventKind
@@ -50,6 +51,18 @@ CONTROLLERS = {
     "LQG": ("integrator", "lqg"),
 }
 _SWAP = re.compile(r"fit \d+ on (\d+) frames swapped in at WFS frame (\d+)")
+#: Sample B's PC1 vibration line [Hz] (eclips_disturbance.synthetic) and the band its PSD peak is sought in.
+LINE_HZ, LINE_BAND_HZ = 16.5, (15.5, 17.5)
+
+
+def line_rejection(disturbance_m: np.ndarray, residual_m: np.ndarray, rate_hz: float) -> float:
+    """PSD of mode 0's disturbance over its residual's at the disturbance's peak within LINE_BAND_HZ."""
+    nperseg = min(disturbance_m.shape[0], int(2 ** np.round(np.log2(4.0 * rate_hz))))
+    f_hz, psd_disturbance = welch(disturbance_m[:, 0], fs=rate_hz, nperseg=nperseg)
+    _, psd_residual = welch(residual_m[:, 0], fs=rate_hz, nperseg=nperseg)
+    band = (f_hz >= LINE_BAND_HZ[0]) & (f_hz <= LINE_BAND_HZ[1])
+    peak = np.flatnonzero(band)[np.argmax(psd_disturbance[band])]
+    return float(psd_disturbance[peak] / psd_residual[peak])
 
 
 def measure_run(bag: Path, settle_s: float, rate_hz: float, model_cache: dict) -> dict:
@@ -72,7 +85,9 @@ def measure_run(bag: Path, settle_s: float, rate_hz: float, model_cache: dict) -
         window = (frames >= start) & (frames < end)
         if window.any():
             convergence.append([used / rate_hz, float(np.sqrt(np.sum(np.mean(values[window] ** 2, axis=0))))])
+    disturbance = run.records["disturbance"].coefficients_m
     return {"residual_rms_m": float(np.sqrt(variance_m2.sum())),
+            "line_rejection": line_rejection(disturbance[settled], values[settled], rate_hz),
             "dark_hole_mean": float(model_cache[key].mean_intensity(variance_m2)),
             "swaps": len(swaps), "refused": refused, "convergence": convergence}
 
@@ -118,6 +133,9 @@ def render(doc: dict) -> str:
         for row in case["rows"]:
             cells = [f"{row[lab]['residual_rms_m'] * 1e12:.2f} / {row[lab]['dark_hole_mean']:.2e}" for lab in labels]
             lines.append(f"| {row['magnitude_v']:g} | " + " | ".join(cells) + " |")
+        lines += ["", f"Mode 1 (PC1) at its {LINE_HZ:g} Hz line, disturbance PSD / residual PSD: " + "; ".join(
+            f"M_V {row['magnitude_v']:g}: " + ", ".join(f"{lab} {row[lab]['line_rejection']:.3g}" for lab in labels)
+            for row in case["rows"]) + "."]
         lines += ["", "Learned predictor / ARMA(2,2) oracle, residual: " + ", ".join(
             f"M_V {row['magnitude_v']:g}: {row['learned predictor']['residual_rms_m'] / row['ARMA(2,2) oracle']['residual_rms_m']:.3f}"
             for row in case["rows"]) + ".", "",

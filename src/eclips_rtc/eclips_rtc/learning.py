@@ -45,9 +45,10 @@ _PSD_SEGMENT_S = 2.56
 _NOISE_BAND = (0.75, 1.0)
 # A line is a PSD peak this many times above the running median of the spectrum.
 _LINE_PROMINENCE = 8.0
-# Regulator's weight on the command [relative to the plant's], only to keep the LQ problem regular:
-# the delay makes the cost independent of the command computed this frame.
-_COMMAND_WEIGHT = 1e-6
+# Regulator's weights on the command [relative to the plant's], tried in turn: the first keeps the LQ
+# problem regular (the delay makes the cost independent of the command computed this frame); the
+# next ones lower the gains until the RTC's recursion has no pole outside the unit circle.
+_COMMAND_WEIGHTS = (1e-6, 1e-4, 1e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0)
 #: Candidate ridge weights of the cross-validated predictor (relative to the regressors' mean power).
 RIDGE_GRID = np.logspace(-4, 2, 13)
 # Telemetry rows below which a vibration model is not identified (a few periods of the slowest lines).
@@ -119,9 +120,9 @@ def _cross_validation_errors(x: np.ndarray, y: np.ndarray, folds: int) -> np.nda
     return errors
 
 
-def _controller_radius(h: np.ndarray, plant: np.ndarray) -> float:
-    """Largest pole modulus of the RTC recursion of the POL predictor ``h`` (1-D)."""
-    _, b = pol_controller_to_arma(h[None, :], [[1.0]], plant)
+def _recursion_radius(num, den, plant: np.ndarray) -> float:
+    """Largest pole modulus of the RTC recursion of one mode's POL controller ``C = (N/D) POL`` (1-D N, D)."""
+    _, b = pol_controller_to_arma(np.atleast_2d(num), np.atleast_2d(den), plant)
     return float(np.max(np.abs(np.roots(np.concatenate([[1.0], -b[0]])))))
 
 
@@ -187,7 +188,7 @@ def fit_pol_predictor(pol_m, loop: LoopModel, order: int, regularisation: float 
         # extrapolate, a DC gain over 1); else the strongest weight, for the check to judge.
         for i in np.argsort(_cross_validation_errors(x, y, folds), kind="stable"):
             h[mode] = _ridge(x, y, RIDGE_GRID[i])
-            if _controller_radius(h[mode], plant) <= 1.0:
+            if _recursion_radius(h[mode], [1.0], plant) <= 1.0:
                 break
         else:
             h[mode] = _ridge(x, y, RIDGE_GRID[-1])
@@ -221,6 +222,12 @@ class VibrationModel:
     damping: tuple
     line_excitation_m2: tuple
     noise_var_m2: float
+
+    def scaled(self, factor: float) -> "VibrationModel":
+        """The same model for the telemetry multiplied by ``factor`` (every variance times its square)."""
+        f2 = factor ** 2
+        return VibrationModel(self.rate_hz, self.continuum_pole, self.continuum_excitation_m2 * f2, self.lines_hz,
+                              self.damping, tuple(v * f2 for v in self.line_excitation_m2), self.noise_var_m2 * f2)
 
     def state_space(self):
         """``(A, H, Q, R)`` of the model: state transition, output row, process and noise covariances."""
@@ -301,11 +308,15 @@ def identify_vibration_model(pol_m, rate_hz: float, max_lines: int = 2) -> Vibra
     if pol.shape[1] != 1:
         raise ValueError(f"identify_vibration_model takes one mode, got {pol.shape[1]}")
     pol = pol[:, 0] - pol[:, 0].mean()
+    # Identified on the telemetry in units of its rms: Riccati solvers fail on covariances of
+    # 1e-25 m^2 (every trial of a PC1 at 1 kHz did), and the simplex steps are relative anyway.
+    scale = float(pol.std())
+    if not scale > 0:
+        raise ValueError("POL telemetry has no variance")
+    pol = pol / scale
     if pol.size < _MIN_IDENTIFY_FRAMES:
         raise ValueError(f"{pol.size} frames of telemetry: at least {_MIN_IDENTIFY_FRAMES} needed to identify a model")
     variance = float(pol.var())
-    if not variance > 0:
-        raise ValueError("POL telemetry has no variance")
     f_hz, psd = pol_psd(pol, rate_hz)
     psd = psd[:, 0]
     noise_var = max(float(noise_floor_psd(f_hz, psd[:, None])[0]) * rate_hz / 2, 1e-6 * variance)
@@ -347,7 +358,7 @@ def identify_vibration_model(pol_m, rate_hz: float, max_lines: int = 2) -> Vibra
     model = unpack(result.x)
     if not np.isfinite(_neg_log_likelihood(model, pol, skip)):
         raise ValueError("no vibration model fits this telemetry (the likelihood is not finite)")
-    return model
+    return model.scaled(scale)
 
 
 def lqg_controller(model: VibrationModel, loop: LoopModel) -> tuple[np.ndarray, np.ndarray]:
@@ -356,12 +367,16 @@ def lqg_controller(model: VibrationModel, loop: LoopModel) -> tuple[np.ndarray, 
     The regulator's state is the disturbance model's plus the commands still to
     land (``len(plant) - 2`` of them): the frame residual
     ``r_{k+1} = H x_{k+1} - sum_j p_j C_{k+1-j}`` is a linear function of it and of
-    ``C_k``, and its variance is the LQ cost. The estimator is the Kalman filter
-    of the model on POL.
+    ``C_k``, and its variance is the LQ cost, plus a weight on ``C_k``: the smallest
+    of ``_COMMAND_WEIGHTS`` whose controller's recursion on the measurement
+    (:func:`pol_controller_to_arma`) has no pole outside the unit circle, which the
+    pole check refuses (a static gain over 1 from POL to the command has one). The
+    estimator is the Kalman filter of the model on POL.
     """
     if not np.isclose(model.rate_hz, loop.rate_hz):
         raise ValueError(f"model identified at {model.rate_hz} Hz, loop at {loop.rate_hz} Hz")
-    a, h, q, r = model.state_space()
+    # The gains do not depend on the scale of the model; the Riccati solvers do (see above).
+    a, h, q, r = model.scaled(1.0 / np.sqrt(model.noise_var_m2 + model.continuum_excitation_m2)).state_space()
     n = a.shape[0]
     plant = loop.discrete_plant()
     m = plant.size - 1  # the oldest command still landing is C_{k+1-m}: m - 1 past commands in the state
@@ -375,15 +390,24 @@ def lqg_controller(model: VibrationModel, loop: LoopModel) -> tuple[np.ndarray, 
         big_b[n, 0] = 1.0
     cost_row = np.concatenate([h @ a, -plant[2:][None, :]], axis=1) if hist else h @ a
     d = -plant[1]
+    k_f, _ = _kalman_gain(a, h, q, r)
+    for weight in _COMMAND_WEIGHTS:
+        num, den = _lqg_for_weight(a, h, k_f, big_a, big_b, cost_row, d, weight * float(plant @ plant), hist)
+        if _recursion_radius(num, den, plant) <= 1.0:
+            break
+    return num, den
+
+
+def _lqg_for_weight(a, h, k_f, big_a, big_b, cost_row, d, command_weight, hist):
+    """``(num, den)`` of the LQG controller (:func:`lqg_controller`) for one weight on the command."""
+    n = a.shape[0]
     q_lq = cost_row.T @ cost_row
     s_lq = cost_row.T * d
-    r_lq = np.array([[d ** 2 + _COMMAND_WEIGHT * float(plant @ plant)]])
+    r_lq = np.array([[d ** 2 + command_weight]])
     p_lq = solve_discrete_are(big_a, big_b, q_lq, r_lq, s=s_lq)
     gain = solve(r_lq + big_b.T @ p_lq @ big_b, big_b.T @ p_lq @ big_a + s_lq.T)
-    k_f, _ = _kalman_gain(a, h, q, r)
     k_x, k_h = gain[:, :n], gain[:, n:]
-    ident = np.eye(n)
-    filt = ident - k_f @ h
+    filt = np.eye(n) - k_f @ h
     # State [x_{k|k-1}; C_{k-1} .. C_{k-hist}], input POL_k, output C_k = -K [x_{k|k}; history].
     c_out = np.concatenate([-k_x @ filt, -k_h], axis=1)
     d_out = -k_x @ k_f
@@ -443,6 +467,19 @@ class LearningConfig:
             raise ValueError(f"learned controller kind must be one of {LEARNED_KINDS}, got {self.kind!r}")
 
 
+def _vibration_model(pol_m: np.ndarray, rate_hz: float, max_lines: int, mode: int) -> VibrationModel:
+    """A mode's model; one without lines when the lines' fit fails (the error names the mode if both do)."""
+    try:
+        return identify_vibration_model(pol_m, rate_hz, max_lines)
+    except (ValueError, LinAlgError) as exc:
+        if max_lines == 0:
+            raise ValueError(f"mode {mode}: {exc}") from exc
+    try:
+        return identify_vibration_model(pol_m, rate_hz, 0)
+    except (ValueError, LinAlgError) as exc:
+        raise ValueError(f"mode {mode}: {exc}") from exc
+
+
 def learn_controller(config: LearningConfig, pol_m, loop: LoopModel) -> tuple[np.ndarray, np.ndarray]:
     """Per-mode ``(a, b)`` of the RTC's recursion, learned from POL telemetry (N, K).
 
@@ -460,7 +497,7 @@ def learn_controller(config: LearningConfig, pol_m, loop: LoopModel) -> tuple[np
         gains = reoptimise_integrator(pol, loop)
         # A gain of 0 leaves its mode open (no recursion), as ControllerSet.bank does.
         return gains[:, None], (gains > 0).astype(float)[:, None]
-    pairs = [lqg_controller(identify_vibration_model(pol[:, mode], loop.rate_hz, config.max_lines), loop)
+    pairs = [lqg_controller(_vibration_model(pol[:, mode], loop.rate_hz, config.max_lines, mode), loop)
              for mode in range(pol.shape[1])]
     width = max(max(len(n), len(d)) for n, d in pairs)
     num = np.zeros((len(pairs), width))
