@@ -58,7 +58,8 @@ def write_command_run(path, *, safe_after=(), open_from=None, finish=True):
         msg = cls(header=header(stamp=stamp(sec=t_ns // 10**9, nanosec=t_ns % 10**9), frame_id=""),
                   frame_index=counter, answers_frame_index=frame, exposure_end_s=frame / RATE_HZ,
                   basis_id="test_basis", space=cls.MODAL, values_m=values, safe_state=safe,
-                  estimate_m=estimate_m, true_residual_m=truth, true_disturbance_m=truth_d)
+                  estimate_m=estimate_m, true_residual_m=truth, true_disturbance_m=truth_d,
+                  pseudo_open_loop_m=np.zeros(0))
         recorder.offer(COMMAND_TOPIC, t_ns, ts.serialize_cdr(msg, DM_COMMAND))
         counter += 1
 
