@@ -1,7 +1,7 @@
 """Learned controllers in the running loop (issue 17): real ROS runs of the RTC with ``controller`` set.
 
 Sample B regenerated on a 64 px pupil with a 32 px WFS, 100 Hz, M_V 0 (as ``test_closed_loop``,
-to keep the suite fast). Four runs, shared through module fixtures:
+to keep the suite fast). The runs (the first three shared through module fixtures):
 
 - lockstep, fixed integrator, 20 s: the reference;
 - lockstep, ``learned_predictor``, 20 s: swaps, the recorded pseudo-open-loop telemetry recomputed
@@ -9,7 +9,9 @@ to keep the suite fast). Four runs, shared through module fixtures:
 - lockstep, a fit that can never pass (``predictor_order`` 200 on a 2 s = 200 frame window: the
   predictor needs ``order + len(plant) - 1 + 4 * order`` frames), 8 s: refused every time, nothing
   swapped, the residual bit for bit the reference's;
-- real time, ``learned_predictor`` fitted every second, 8 s: the fits run in a worker process.
+- real time, each learned controller fitted every second, 12 s at M_V 5: the fits run in a worker process;
+- lockstep, a learned predictor and an LQG fitted once and frozen, 31 s: their residual per mode
+  against the sampled-loop model.
 
 The refusals of impossible settings at start-up start the RTC node alone (seconds), as
 ``test_integrity_params`` does.
@@ -39,7 +41,10 @@ SMALL = dict(sample="B", magnitude_v=0.0, rate_hz=RATE_HZ, controller="integrato
              pixels_across=32, series_duration_s=20.0)
 LOCKSTEP_S = 20.0
 REFUSED_S = 8.0
-REALTIME_S = 8.0
+REALTIME_S = 12.0
+# The real-time runs' star: a bright star's learned controllers are tuned to the 1.5-frame delay and
+# diverge when a loaded machine applies commands late (docs/closed_loop.md); at M_V 5 they are not.
+REALTIME_MAGNITUDE_V = 5.0
 # predictor_order 200 on a 200-frame window: fit_pol_predictor needs 200 + 4 - 1 + 4 * 200 frames.
 NEVER_FITS = {"controller": "learned_predictor", "predictor_order": 200, "learning_window_s": 2.0,
               "learning_min_window_s": 2.0}
@@ -56,7 +61,7 @@ def root(tmp_path_factory):
 
 def _prepare(root, name, rtc=None, **spec):
     """A prepared run folder's parameter file, its RTC section updated with ``rtc``."""
-    params_file = prepare_run(RunSpec(**SMALL, **spec), root / name, bags_dir=root / "bags",
+    params_file = prepare_run(RunSpec(**{**SMALL, **spec}), root / name, bags_dir=root / "bags",
                               cache_dir=root / "cache")
     if rtc:
         params = yaml.safe_load(params_file.read_text())
@@ -296,11 +301,14 @@ def test_the_rtc_refuses_impossible_learning_settings_at_start(root, tmp_path, c
 
 # -- 4. real time ------------------------------------------------------------------------------------
 
-def test_realtime_learned_predictor_fits_in_the_worker_and_swaps(root):
-    """Fits every second, the first once 1 s of telemetry is there: a WFS outage (the machine is shared)
-    resets the telemetry, so a short first window leaves time for a swap in 8 s whatever happens."""
-    params_file = _prepare(root, "realtime", duration_s=REALTIME_S, timing="realtime", learning="learned_predictor",
-                           rtc={"learning_update_period_s": 1.0, "learning_min_window_s": 1.0})
+@pytest.mark.parametrize("kind", ["learned_predictor", "lqg", "adaptive_integrator"])
+def test_realtime_learned_controller_fits_in_the_worker_and_swaps(root, kind):
+    """Fits every second, the first once 1.5 s of telemetry is there (the LQG's identification needs
+    128 frames): a WFS outage (the machine is shared) resets the telemetry, so a short first window
+    leaves time for a swap in 12 s whatever happens."""
+    params_file = _prepare(root, f"realtime_{kind}", duration_s=REALTIME_S, timing="realtime", learning=kind,
+                           magnitude_v=REALTIME_MAGNITUDE_V,
+                           rtc={"learning_update_period_s": 1.0, "learning_min_window_s": 1.5})
     workers = {}
 
     def watch(pid):
@@ -317,9 +325,10 @@ def test_realtime_learned_predictor_fits_in_the_worker_and_swaps(root):
     outages = [c.answers_frame_index for c in _commands(params_file.parent / "bag") if c.safe_state]
     print("\n" + "\n".join(updates) + f"\nsafe-state commands answering WFS frames {outages}"
           f"\nworker processes seen: {workers}")
-    swaps = [m for m in map(SWAPPED.search, updates) if m]
+    swapped = re.compile(rf"rtc: {kind} fit (\d+) on (\d+) frames swapped in at WFS frame (\d+)$")
+    swaps = [m for m in map(swapped.search, updates) if m]
     assert swaps, updates
-    assert all(SWAPPED.search(m) or "refused" in m for m in updates), updates
+    assert all(swapped.search(m) or "refused" in m for m in updates), updates
     # In real time the fits run in a worker process the RTC's learner spawned (multiprocessing "spawn"):
     # the loop's only child process that runs multiprocessing's spawn_main.
     assert len(workers) == 1, workers

@@ -170,6 +170,21 @@ def test_an_unstable_update_is_refused_and_the_schedule_holds():
     assert frozen.fits_started == 2
 
 
+def test_a_fit_outside_the_delay_margin_is_refused_naming_the_delay():
+    loop = LoopModel(100.0, 1.5)
+    phi = disturbance_m(100.0, 1000)
+    telemetry = PolTelemetry(loop, 2, 1000)
+    run_loop(IntegratorBank([0.3, 0.3]), loop, phi, 1e-13, telemetry=telemetry)
+    nominal = fit_and_check(LearningConfig("learned_predictor", 1000), telemetry.pol_m(), loop, 1)
+    assert nominal.bank is not None, nominal.refused
+    # A predictor of a bright star's disturbance is tuned to its delay: 1.5 frames off, it diverges.
+    wide = fit_and_check(LearningConfig("learned_predictor", 1000, delay_margin_frames=1.5), telemetry.pol_m(),
+                         loop, 2)
+    assert wide.bank is None and "frames of delay" in wide.refused, wide.refused
+    with pytest.raises(ValueError, match="delay_margin_frames"):
+        LearningConfig("lqg", 100, delay_margin_frames=-1.0)
+
+
 def test_fit_faults_are_refusals_not_crashes():
     loop = LoopModel(100.0, 1.5)
     short = np.zeros((20, 2))

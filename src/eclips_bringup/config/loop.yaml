@@ -88,6 +88,10 @@ rtc:
     learning_window_s: 10.0         # telemetry a fit uses, the most recent
     learning_min_window_s: 2.0      # telemetry before the first fit
     learning_max_fits: 0            # then the controller in use stays (frozen); 0 = no limit
+    # A fit must keep the loop stable with the delay off by this many frames; 0 = nominal
+    # only. Learned controllers are tuned to the delay (docs/closed_loop.md): in real time
+    # on a loaded machine, late commands can make them diverge (the RTC then opens the loop).
+    learning_delay_margin_frames: 0.0
     predictor_order: 10
     predictor_regularisation: -1.0  # ridge weight; -1 = chosen by cross-validation on the window
     lqg_max_lines: 2

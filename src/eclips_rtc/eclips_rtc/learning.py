@@ -36,7 +36,7 @@ from scipy.optimize import minimize
 from scipy.signal import find_peaks, lfilter, ss2tf, welch
 
 from .optimize import ResidualModel, optimize_integrator
-from .transfer import LoopModel, wfs_tf
+from .transfer import LoopModel, is_stable, wfs_tf
 
 LEARNED_KINDS = ("learned_predictor", "lqg", "adaptive_integrator")
 # Welch segments of about this many seconds (lines of a few Hz apart resolved at 100 Hz and 1 kHz).
@@ -454,6 +454,11 @@ class LearningConfig:
         Its ridge weight (relative); None: cross-validated (``fit_pol_predictor``).
     max_lines : int
         Lines per mode in the LQG's model.
+    delay_margin_frames : float
+        A fit must also keep every mode's closed loop stable with the delay off by up
+        to this many frames (checked at +-margin and +-margin/2; 0 = the nominal delay
+        only). Learned predictors are tuned to the delay: sample B at 100 Hz and M_V 0,
+        both learned controllers' loops are unstable at 1.75 frames (docs/closed_loop.md).
     """
 
     kind: str
@@ -461,10 +466,25 @@ class LearningConfig:
     predictor_order: int = 10
     predictor_regularisation: float | None = None
     max_lines: int = 2
+    delay_margin_frames: float = 0.0
 
     def __post_init__(self):
         if self.kind not in LEARNED_KINDS:
             raise ValueError(f"learned controller kind must be one of {LEARNED_KINDS}, got {self.kind!r}")
+        if not self.delay_margin_frames >= 0:
+            raise ValueError(f"delay_margin_frames must be >= 0, got {self.delay_margin_frames}")
+
+    def check_delay_margin(self, a, b, loop: LoopModel) -> None:
+        """Raise ValueError, naming the mode and the delay, when a mode's loop is unstable within the margin."""
+        margin = self.delay_margin_frames
+        for delay in (loop.delay_frames + s * margin for s in (-1.0, -0.5, 0.5, 1.0) if margin):
+            if delay < 0:
+                continue
+            perturbed = LoopModel(loop.rate_hz, delay)
+            for mode in range(a.shape[0]):
+                if np.any(a[mode] != 0) and not is_stable(perturbed, a[mode], b[mode]):
+                    raise ValueError(f"mode {mode}: the closed loop is unstable with {delay:g} frames of delay "
+                                     f"(delay_margin_frames {margin:g} around {loop.delay_frames:g})")
 
 
 def _vibration_model(pol_m: np.ndarray, rate_hz: float, max_lines: int, mode: int) -> VibrationModel:

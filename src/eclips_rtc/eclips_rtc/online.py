@@ -52,6 +52,7 @@ def fit_and_check(config: LearningConfig, pol_m: np.ndarray, loop: LoopModel, fi
     try:
         a, b = learn_controller(config, pol_m, loop)
         bank = ArmaBank(a, b, loop=loop)
+        config.check_delay_margin(bank.a, bank.b, loop)
     except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
         return Update(fit_index, pol_m.shape[0], None, f"{type(exc).__name__}: {exc}")
     return Update(fit_index, pol_m.shape[0], bank)

@@ -94,6 +94,8 @@ PARAMS = [
           min_value=0.01, max_value=600.0),
     Param("learning_max_fits", 0, "fits after which the learned controller in use stays (frozen); 0 = no limit",
           min_value=0, max_value=1_000_000),
+    Param("learning_delay_margin_frames", 0.0, "a learned controller must keep the loop stable with the delay off "
+          "by up to this many frames, or it is refused; 0 = the nominal delay only", min_value=0.0, max_value=10.0),
     Param("predictor_order", 10, "learned_predictor: taps of the POL predictor per mode", min_value=1,
           max_value=200),
     Param("predictor_regularisation", -1.0, "learned_predictor: ridge weight, relative to the mean power of "
@@ -161,7 +163,7 @@ class RtcNode(LoopNode):
         window_frames = max(int(round(p["learning_window_s"] * p["rate_hz"])), loop.discrete_plant().size)
         config = LearningConfig(p["controller"], window_frames, p["predictor_order"],
                                 None if p["predictor_regularisation"] < 0 else p["predictor_regularisation"],
-                                p["lqg_max_lines"])
+                                p["lqg_max_lines"], p["learning_delay_margin_frames"])
         learner = OnlineLearner(config, loop, update_frames=max(1, int(round(p["learning_update_period_s"]
                                                                              * p["rate_hz"]))),
                                 min_frames=max(1, int(round(p["learning_min_window_s"] * p["rate_hz"]))),
