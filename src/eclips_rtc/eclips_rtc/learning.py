@@ -104,26 +104,39 @@ def _ridge(x: np.ndarray, y: np.ndarray, weight: float) -> np.ndarray:
     return solve(normal + weight * scale * np.eye(x.shape[1]), x.T @ y, assume_a="pos")
 
 
-def _cross_validation_errors(x: np.ndarray, y: np.ndarray, folds: int) -> np.ndarray:
-    """Error of each ridge weight of :data:`RIDGE_GRID` on contiguous held-out folds.
+def _cross_validated_taps(x: np.ndarray, y: np.ndarray, folds: int, plant: np.ndarray) -> np.ndarray:
+    """Taps of the most regularised candidate within one standard error of the best held-out error.
 
-    The held-out target ``POL_k`` carries the WFS noise, which adds the same
-    variance to every candidate's error: the comparison is unbiased.
+    Candidates: every weight of :data:`RIDGE_GRID`, and no correction at all (taps 0),
+    whose recursion is stable (the pole check refuses the others: with a small weight
+    a predictor of a slow signal can extrapolate, a static gain over 1). The held-out
+    target ``POL_k`` carries the WFS noise, which adds the same variance to every
+    candidate's error, so the comparison is unbiased, but at a faint star that noise
+    makes it as uncertain as the differences it measures: the one-standard-error rule
+    (Hastie, Tibshirani & Friedman, *Elements of Statistical Learning*, 7.10) then
+    keeps the loop open rather than feed it a predictor fitted to the noise.
     """
     edges = np.linspace(0, y.size, folds + 1).astype(int)
-    errors = np.zeros(RIDGE_GRID.size)
-    for lo, hi in zip(edges[:-1], edges[1:]):
+    errors = np.zeros((RIDGE_GRID.size + 1, folds))  # the last row: taps 0
+    for f, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
         train = np.ones(y.size, bool)
         train[lo:hi] = False
         for i, weight in enumerate(RIDGE_GRID):
-            errors[i] += np.sum((y[lo:hi] - x[lo:hi] @ _ridge(x[train], y[train], weight)) ** 2)
-    return errors
+            errors[i, f] = np.mean((y[lo:hi] - x[lo:hi] @ _ridge(x[train], y[train], weight)) ** 2)
+        errors[-1, f] = np.mean(y[lo:hi] ** 2)
+    candidates = [_ridge(x, y, weight) for weight in RIDGE_GRID] + [np.zeros(x.shape[1])]
+    stable = np.array([_recursion_radius(h, [1.0], plant) <= 1.0 for h in candidates])
+    mean = errors.mean(axis=1)
+    best = int(np.argmin(np.where(stable, mean, np.inf)))
+    within = stable & (mean <= mean[best] + errors[best].std(ddof=1) / np.sqrt(folds))
+    return candidates[int(np.flatnonzero(within)[-1])]  # ordered from the weakest weight to taps 0
 
 
 def _recursion_radius(num, den, plant: np.ndarray) -> float:
     """Largest pole modulus of the RTC recursion of one mode's POL controller ``C = (N/D) POL`` (1-D N, D)."""
     _, b = pol_controller_to_arma(np.atleast_2d(num), np.atleast_2d(den), plant)
-    return float(np.max(np.abs(np.roots(np.concatenate([[1.0], -b[0]])))))
+    roots = np.roots(np.concatenate([[1.0], -b[0]]))
+    return float(np.max(np.abs(roots))) if roots.size else 0.0
 
 
 def fit_pol_predictor(pol_m, loop: LoopModel, order: int, regularisation: float | None = None,
@@ -144,8 +157,8 @@ def fit_pol_predictor(pol_m, loop: LoopModel, order: int, regularisation: float 
         Taps per mode, >= 1.
     regularisation : float or None
         Ridge weight relative to the regressors' mean power, >= 0; None: chosen per
-        mode among :data:`RIDGE_GRID` by ``folds``-fold cross-validation on contiguous
-        blocks of the window (the best one whose recursion is stable). A faint star's POL is mostly noise, and a weight right
+        mode among :data:`RIDGE_GRID` and no correction by ``folds``-fold cross-validation on
+        contiguous blocks of the window (:func:`_cross_validated_taps`). A faint star's POL is mostly noise, and a weight right
         for a bright star then fits the noise (sample B at M_V 6, 100 Hz, 10 taps fitted
         on 10 s: 10.8 pm rms on the next 10 s with a weight of 1e-3, 9.9 pm cross-validated).
     folds : int
@@ -180,18 +193,8 @@ def fit_pol_predictor(pol_m, loop: LoopModel, order: int, regularisation: float 
         y = pol[rows, mode]
         if not np.trace(x.T @ x) > 0:
             continue  # a mode with no signal is left open
-        if regularisation is not None:
-            h[mode] = _ridge(x, y, regularisation)
-            continue
-        # The best cross-validated weight whose recursion has no pole outside the unit circle
-        # (the pole check refuses those: with a small weight a predictor of a slow signal can
-        # extrapolate, a DC gain over 1); else the strongest weight, for the check to judge.
-        for i in np.argsort(_cross_validation_errors(x, y, folds), kind="stable"):
-            h[mode] = _ridge(x, y, RIDGE_GRID[i])
-            if _recursion_radius(h[mode], [1.0], plant) <= 1.0:
-                break
-        else:
-            h[mode] = _ridge(x, y, RIDGE_GRID[-1])
+        h[mode] = (_cross_validated_taps(x, y, folds, plant) if regularisation is None
+                   else _ridge(x, y, regularisation))
     return h
 
 
