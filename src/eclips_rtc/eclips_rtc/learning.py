@@ -503,6 +503,26 @@ def _vibration_model(pol_m: np.ndarray, rate_hz: float, max_lines: int, mode: in
         raise ValueError(f"mode {mode}: {exc}") from exc
 
 
+# Fraction of the telemetry window an LQG's model is checked on, after being identified on the rest.
+_HELD_OUT_FRACTION = 0.2
+
+
+def _helps(pol_m: np.ndarray, num, den, plant: np.ndarray, first: int, blocks: int = 5) -> bool:
+    """Whether ``C = (N/D) POL`` leaves a frame residual on the telemetry (N,) from row ``first`` on lower
+    than no correction, by more than one standard error (over ``blocks`` contiguous blocks).
+
+    The residual it would have left, ``POL_k - (p * C)_k``, and the open loop's,
+    ``POL_k``, share the WFS noise of ``POL_k``; at a faint star that noise hides an
+    identified model's error, whose correction then only feeds the noise into the loop
+    (sample B, 100 Hz, M_V 10: a mode's residual 8x its open loop's), so the
+    difference must stand out of its own scatter, on rows the model was not fitted on.
+    """
+    commands = lfilter(num, den, pol_m)
+    gain = (pol_m - lfilter(plant, [1.0], commands)) ** 2 - pol_m ** 2
+    means = np.array([chunk.mean() for chunk in np.array_split(gain[first:], blocks)])
+    return bool(means.mean() < -means.std(ddof=1) / np.sqrt(blocks))
+
+
 def learn_controller(config: LearningConfig, pol_m, loop: LoopModel) -> tuple[np.ndarray, np.ndarray]:
     """Per-mode ``(a, b)`` of the RTC's recursion, learned from POL telemetry (N, K).
 
@@ -520,8 +540,14 @@ def learn_controller(config: LearningConfig, pol_m, loop: LoopModel) -> tuple[np
         gains = reoptimise_integrator(pol, loop)
         # A gain of 0 leaves its mode open (no recursion), as ControllerSet.bank does.
         return gains[:, None], (gains > 0).astype(float)[:, None]
-    pairs = [lqg_controller(_vibration_model(pol[:, mode], loop.rate_hz, config.max_lines, mode), loop)
-             for mode in range(pol.shape[1])]
+    # Each mode's model is identified on the window but its last _HELD_OUT_FRACTION, and kept only
+    # if its LQG clearly helps there; otherwise the mode stays open (no correction).
+    held_out = int(round(pol.shape[0] * (1.0 - _HELD_OUT_FRACTION)))
+    pairs = []
+    for mode in range(pol.shape[1]):
+        model = _vibration_model(pol[:held_out, mode], loop.rate_hz, config.max_lines, mode)
+        num, den = lqg_controller(model, loop)
+        pairs.append((num, den) if _helps(pol[:, mode], num, den, plant, held_out) else (np.zeros(1), np.ones(1)))
     width = max(max(len(n), len(d)) for n, d in pairs)
     num = np.zeros((len(pairs), width))
     den = np.zeros((len(pairs), width))
