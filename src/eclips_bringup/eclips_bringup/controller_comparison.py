@@ -86,7 +86,9 @@ def measure_run(bag: Path, settle_s: float, rate_hz: float, model_cache: dict) -
         if window.any():
             convergence.append([used / rate_hz, float(np.sqrt(np.sum(np.mean(values[window] ** 2, axis=0))))])
     disturbance = run.records["disturbance"].coefficients_m
-    return {"residual_rms_m": float(np.sqrt(variance_m2.sum())),
+    opened = run.rtc["opened"]
+    return {"opened": opened["message"] if opened else "",
+            "residual_rms_m": float(np.sqrt(variance_m2.sum())),
             "line_rejection": line_rejection(disturbance[settled], values[settled], rate_hz),
             "dark_hole_mean": float(model_cache[key].mean_intensity(variance_m2)),
             "swaps": len(swaps), "refused": refused, "convergence": convergence}
@@ -103,7 +105,11 @@ def run_case(sample: str, rate_hz: float, magnitude_v: float, label: str, args, 
         if run_dir.exists():
             raise SystemExit(f"{run_dir}: an unfinished run folder; remove it and run again")
         params_file = prepare_run(spec, run_dir, Path(args.bags_dir), Path(args.cache_dir))
-        if run_loop(str(params_file)) != 0:
+        failed = run_loop(str(params_file)) != 0
+        # A loop the RTC opened (its divergence detector) is a result, reported as such; any other
+        # failure stops the comparison.
+        if failed and not ((bag / "metadata.yaml").exists() and measure_run(bag, args.settle_s, rate_hz,
+                                                                             model_cache)["opened"]):
             raise SystemExit(f"{run_dir}: the loop failed (see its log above)")
     return measure_run(bag, args.settle_s, rate_hz, model_cache)
 
@@ -130,14 +136,24 @@ def render(doc: dict) -> str:
         lines += [f"## Sample {case['sample']}, {case['rate_hz']:g} Hz", "",
                   "| M_V | " + " | ".join(f"{lab} residual [pm] / DH" for lab in labels) + " |",
                   "|---|" + "---|" * len(labels)]
+        opened = []
         for row in case["rows"]:
-            cells = [f"{row[lab]['residual_rms_m'] * 1e12:.2f} / {row[lab]['dark_hole_mean']:.2e}" for lab in labels]
+            cells = [f"{row[lab]['residual_rms_m'] * 1e12:.2f} / {row[lab]['dark_hole_mean']:.2e}"
+                     if not row[lab].get("opened") else "loop opened" for lab in labels]
             lines.append(f"| {row['magnitude_v']:g} | " + " | ".join(cells) + " |")
+            opened += [f"M_V {row['magnitude_v']:g}, {lab}: {row[lab]['opened']}" for lab in labels
+                       if row[lab].get("opened")]
+        if opened:
+            lines += ["", "Loops the RTC opened (their figures are not a closed loop's): " + "; ".join(opened) + "."]
         lines += ["", f"Mode 1 (PC1) at its {LINE_HZ:g} Hz line, disturbance PSD / residual PSD: " + "; ".join(
             f"M_V {row['magnitude_v']:g}: " + ", ".join(f"{lab} {row[lab]['line_rejection']:.3g}" for lab in labels)
             for row in case["rows"]) + "."]
         lines += ["", "Learned predictor / ARMA(2,2) oracle, residual: " + ", ".join(
             f"M_V {row['magnitude_v']:g}: {row['learned predictor']['residual_rms_m'] / row['ARMA(2,2) oracle']['residual_rms_m']:.3f}"
+            for row in case["rows"]) + ".",
+            "", "LQG / integrator, residual: " + ", ".join(
+            f"M_V {row['magnitude_v']:g}: " + ("opened" if row["LQG"].get("opened") else
+                                              f"{row['LQG']['residual_rms_m'] / row['integrator']['residual_rms_m']:.3f}")
             for row in case["rows"]) + ".", "",
             "Convergence (total residual [pm] over each update period, against the telemetry seconds the "
             "controller in use was fitted on):", ""]
