@@ -303,19 +303,21 @@ def test_the_rtc_refuses_impossible_learning_settings_at_start(root, tmp_path, c
 
 @pytest.mark.parametrize("kind", ["learned_predictor", "lqg", "adaptive_integrator"])
 def test_realtime_learned_controller_fits_in_the_worker_and_swaps(root, kind):
-    """Fits every second, the first once 1.5 s of telemetry is there (the LQG's identification needs
-    128 frames): a WFS outage (the machine is shared) resets the telemetry, so a short first window
-    leaves time for a swap in 12 s whatever happens."""
-    params_file = _prepare(root, f"realtime_{kind}", duration_s=REALTIME_S, timing="realtime", learning=kind,
+    """Fits every second, the first once 2 s of telemetry is there (the LQG identifies its models on
+    80 % of the window and needs 128 frames): a WFS outage (the machine is shared) resets the
+    telemetry, so a short first window leaves time for a swap in 12 s whatever happens."""
+    # An LQG fit takes seconds in the worker (up to 10 s on 250 frames, measured), the others milliseconds.
+    duration_s = 2 * REALTIME_S if kind == "lqg" else REALTIME_S
+    params_file = _prepare(root, f"realtime_{kind}", duration_s=duration_s, timing="realtime", learning=kind,
                            magnitude_v=REALTIME_MAGNITUDE_V,
-                           rtc={"learning_update_period_s": 1.0, "learning_min_window_s": 1.5})
+                           rtc={"learning_update_period_s": 1.0, "learning_min_window_s": 2.0})
     workers = {}
 
     def watch(pid):
         workers.update({child: cmdline for child, cmdline in _descendants(pid).items() if "spawn_main" in cmdline})
 
     result = _run(params_file, timeout_s=300, watch=watch)
-    frames = int(REALTIME_S * RATE_HZ)
+    frames = int(duration_s * RATE_HZ)
     rows = _finished(result)
     # Loose: the machine is shared and noisy; frames may be late, lost or skipped.
     assert int(rows["rtc"]["processed"]) >= frames // 2, result.stdout

@@ -8,6 +8,7 @@
   <license>BSD-3-Clause</license>
 
   <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
   <!-- launch/loop.launch.py; the PyPI wheels of this workspace have no launch (README). -->
