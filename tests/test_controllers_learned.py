@@ -153,22 +153,23 @@ def _finished(result) -> dict:
 
 # -- the runs -------------------------------------------------------------------------------------
 
-@pytest.fixture(scope="module")
-def fixed_run(root):
-    params_file = _prepare(root, "fixed", duration_s=LOCKSTEP_S)
+def _lockstep_run(root, name, **spec):
+    """A finished lockstep run of LOCKSTEP_S whose RTC processed every frame: its parameter file and bag."""
+    params_file = _prepare(root, name, duration_s=LOCKSTEP_S, **spec)
     result = _run(params_file, timeout_s=300)
     rows = _finished(result)
     assert int(rows["rtc"]["processed"]) == int(LOCKSTEP_S * RATE_HZ), result.stdout
     return params_file, load_run(params_file.parent / "bag")
+
+
+@pytest.fixture(scope="module")
+def fixed_run(root):
+    return _lockstep_run(root, "fixed")
 
 
 @pytest.fixture(scope="module")
 def learned_run(root):
-    params_file = _prepare(root, "learned", duration_s=LOCKSTEP_S, learning="learned_predictor")
-    result = _run(params_file, timeout_s=300)
-    rows = _finished(result)
-    assert int(rows["rtc"]["processed"]) == int(LOCKSTEP_S * RATE_HZ), result.stdout
-    return params_file, load_run(params_file.parent / "bag")
+    return _lockstep_run(root, "learned", learning="learned_predictor")
 
 
 @pytest.fixture(scope="module")

@@ -106,12 +106,16 @@ def run_case(sample: str, rate_hz: float, magnitude_v: float, label: str, args, 
             raise SystemExit(f"{run_dir}: an unfinished run folder; remove it and run again")
         params_file = prepare_run(spec, run_dir, Path(args.bags_dir), Path(args.cache_dir))
         failed = run_loop(str(params_file)) != 0
-        # A loop the RTC opened (its divergence detector) is a result, reported as such; any other
-        # failure stops the comparison.
-        if failed and not ((bag / "metadata.yaml").exists() and measure_run(bag, args.settle_s, rate_hz,
-                                                                             model_cache)["opened"]):
+        if failed and not (bag / "metadata.yaml").exists():
             raise SystemExit(f"{run_dir}: the loop failed (see its log above)")
-    return measure_run(bag, args.settle_s, rate_hz, model_cache)
+    else:
+        failed = False
+    result = measure_run(bag, args.settle_s, rate_hz, model_cache)
+    # A loop the RTC opened (its divergence detector) is a result, reported as such; any other
+    # failure stops the comparison.
+    if failed and not result["opened"]:
+        raise SystemExit(f"{run_dir}: the loop failed (see its log above)")
+    return result
 
 
 def render(doc: dict) -> str:

@@ -107,8 +107,11 @@ class ModalRtc:
             raise ValueError(f"{controllers.num_modes} controllers for a calibration of "
                              f"{calibration.num_modes} modes")
         self.calibration = calibration
+        self._set_controllers(controllers)
+
+    def _set_controllers(self, controllers: ArmaBank) -> None:
         self.controllers = controllers
-        # Read every frame (divergence detector): computed here and at each swap, not per frame.
+        # Read every frame (divergence detector): computed here, once per set of controllers.
         self._controlled = np.any(controllers.a != 0, axis=1)
         self._controlled.flags.writeable = False
 
@@ -152,10 +155,7 @@ class ModalRtc:
         if controllers.num_modes != self.num_modes:
             raise ValueError(f"{controllers.num_modes} controllers to replace {self.num_modes}")
         controllers.load_history(measurements_m, commands_m)
-        self.controllers = controllers
-        controlled = np.any(controllers.a != 0, axis=1)
-        controlled.flags.writeable = False
-        self._controlled = controlled
+        self._set_controllers(controllers)
 
     def restart_from(self, command_m: np.ndarray) -> None:
         """Resume control of a DM holding ``command_m`` (K,) (``ArmaBank.restart_from``)."""
