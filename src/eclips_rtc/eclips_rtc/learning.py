@@ -507,29 +507,54 @@ def _vibration_model(pol_m: np.ndarray, rate_hz: float, max_lines: int, mode: in
 _HELD_OUT_FRACTION = 0.2
 
 
-def _helps(pol_m: np.ndarray, num, den, plant: np.ndarray, first: int, blocks: int = 5) -> bool:
-    """Whether ``C = (N/D) POL`` leaves a frame residual on the telemetry (N,) from row ``first`` on lower
-    than no correction, by more than one standard error (over ``blocks`` contiguous blocks).
+def _pol_form(a, b, plant: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One mode's RTC recursion ``(a, b)`` as a controller on POL, ``C = (N/D) POL``: ``N = A``, ``D = B + A P``.
 
-    The residual it would have left, ``POL_k - (p * C)_k``, and the open loop's,
-    ``POL_k``, share the WFS noise of ``POL_k``; at a faint star that noise hides an
-    identified model's error, whose correction then only feeds the noise into the loop
-    (sample B, 100 Hz, M_V 10: a mode's residual 8x its open loop's), so the
-    difference must stand out of its own scatter, on rows the model was not fitted on.
+    The inverse of :func:`pol_controller_to_arma`: from ``C B = A M`` and ``M = POL - P C``.
     """
-    commands = lfilter(num, den, pol_m)
-    gain = (pol_m - lfilter(plant, [1.0], commands)) ** 2 - pol_m ** 2
+    a = np.asarray(a, dtype=float)
+    return a, npoly.polyadd(np.concatenate([[1.0], -np.asarray(b, dtype=float)]), npoly.polymul(a, plant))
+
+
+def _clearly_better(pol_m: np.ndarray, candidate, reference, plant: np.ndarray, first: int,
+                    blocks: int = 5) -> bool:
+    """Whether the POL controller ``candidate`` ``(N, D)`` leaves a lower frame residual than ``reference``
+    (``(N, D)``, or None: no correction) on the telemetry (N,) from row ``first`` on, by more than one
+    standard error (over ``blocks`` contiguous blocks).
+
+    The residual a controller would have left is ``POL_k - (p * C)_k``. Both share the
+    WFS noise of ``POL_k`` (the commands come a frame or more later, so the
+    difference is unbiased); at a faint star that noise hides an identified model's
+    error, whose correction then only feeds the noise into the loop (sample B, 100 Hz,
+    M_V 10: a mode's residual 8x its open loop's), so the difference must stand out of
+    its own scatter, on rows the model was not fitted on.
+    """
+    def squared_residual(pair):
+        if pair is None:
+            return pol_m ** 2
+        return (pol_m - lfilter(plant, [1.0], lfilter(pair[0], pair[1], pol_m))) ** 2
+
+    gain = squared_residual(candidate) - squared_residual(reference)
     means = np.array([chunk.mean() for chunk in np.array_split(gain[first:], blocks)])
     return bool(means.mean() < -means.std(ddof=1) / np.sqrt(blocks))
 
 
-def learn_controller(config: LearningConfig, pol_m, loop: LoopModel) -> tuple[np.ndarray, np.ndarray]:
+def learn_controller(config: LearningConfig, pol_m, loop: LoopModel,
+                     current: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per-mode ``(a, b)`` of the RTC's recursion, learned from POL telemetry (N, K).
+
+    Parameters
+    ----------
+    current : (a, b), optional
+        The recursion in use (``ArmaBank.a``, ``ArmaBank.b``, K modes). An LQG mode's new
+        controller replaces its current one only where it is clearly better on the
+        held-out telemetry; None: the reference is no correction.
 
     Raises
     ------
     ValueError
-        When the telemetry does not allow the fit (too short, non-finite, no model fits).
+        When the telemetry does not allow the fit (too short, non-finite, no model fits),
+        or ``current`` is not for K modes.
     """
     pol = _as_modes(pol_m)
     plant = loop.discrete_plant()
@@ -540,18 +565,31 @@ def learn_controller(config: LearningConfig, pol_m, loop: LoopModel) -> tuple[np
         gains = reoptimise_integrator(pol, loop)
         # A gain of 0 leaves its mode open (no recursion), as ControllerSet.bank does.
         return gains[:, None], (gains > 0).astype(float)[:, None]
-    # Each mode's model is identified on the window but its last _HELD_OUT_FRACTION, and kept only
-    # if its LQG clearly helps there; otherwise the mode stays open (no correction).
+    in_use = [(np.zeros(1), np.zeros(0))] * pol.shape[1]
+    references = [None] * pol.shape[1]
+    if current is not None:
+        a_in_use, b_in_use = (np.atleast_2d(np.asarray(c, dtype=float)) for c in current)
+        if a_in_use.shape[0] != pol.shape[1] or b_in_use.shape[0] != pol.shape[1]:
+            raise ValueError(f"the controllers in use are for {a_in_use.shape[0]} modes, the telemetry has "
+                             f"{pol.shape[1]}")
+        in_use = list(zip(a_in_use, b_in_use))
+        references = [_pol_form(a_m, b_m, plant) for a_m, b_m in in_use]
+    # Each mode's model is identified on the window but its last _HELD_OUT_FRACTION; its LQG replaces the
+    # mode's reference (the controller in use, or no correction) only if clearly better there. At a faint
+    # star, where an identified model is mostly noise, the optimised integrator a loop starts with stays.
     held_out = int(round(pol.shape[0] * (1.0 - _HELD_OUT_FRACTION)))
-    pairs = []
-    for mode in range(pol.shape[1]):
+    rows = []
+    for mode, reference in enumerate(references):
         model = _vibration_model(pol[:held_out, mode], loop.rate_hz, config.max_lines, mode)
         num, den = lqg_controller(model, loop)
-        pairs.append((num, den) if _helps(pol[:, mode], num, den, plant, held_out) else (np.zeros(1), np.ones(1)))
-    width = max(max(len(n), len(d)) for n, d in pairs)
-    num = np.zeros((len(pairs), width))
-    den = np.zeros((len(pairs), width))
-    for mode, (n_m, d_m) in enumerate(pairs):
-        num[mode, :len(n_m)] = n_m
-        den[mode, :len(d_m)] = d_m
-    return pol_controller_to_arma(num, den, plant)
+        if _clearly_better(pol[:, mode], (num, den), reference, plant, held_out):
+            a_m, b_m = pol_controller_to_arma(num, den, plant)
+            rows.append((a_m[0], b_m[0]))
+        else:
+            rows.append(in_use[mode])
+    a = np.zeros((len(rows), max(len(a_m) for a_m, _ in rows)))
+    b = np.zeros((len(rows), max(len(b_m) for _, b_m in rows)))
+    for mode, (a_m, b_m) in enumerate(rows):
+        a[mode, :len(a_m)] = a_m
+        b[mode, :len(b_m)] = b_m
+    return a, b

@@ -47,10 +47,12 @@ def _import_learning() -> None:
     """The worker's first job, at start: the fitting code imported (this module's imports) before any fit."""
 
 
-def fit_and_check(config: LearningConfig, pol_m: np.ndarray, loop: LoopModel, fit_index: int) -> Update:
-    """One fit and its pole check; any fault of the fit or of its result is a refusal (never raises)."""
+def fit_and_check(config: LearningConfig, pol_m: np.ndarray, loop: LoopModel, fit_index: int,
+                  current: tuple[np.ndarray, np.ndarray] | None = None) -> Update:
+    """One fit (``current``: the recursion in use, as ``learn_controller``) and its pole check; any fault of
+    the fit or of its result is a refusal (never raises)."""
     try:
-        a, b = learn_controller(config, pol_m, loop)
+        a, b = learn_controller(config, pol_m, loop, current)
         bank = ArmaBank(a, b, loop=loop)
         config.check_delay_margin(bank.a, bank.b, loop)
     except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
@@ -82,7 +84,7 @@ class OnlineLearner:
     max_fits : int
         Fits after which the controller in use stays (frozen); 0 = no limit.
     fit : callable, optional
-        ``fit(config, pol_m, loop, fit_index) -> Update``, :func:`fit_and_check` by default
+        ``fit(config, pol_m, loop, fit_index, current) -> Update``, :func:`fit_and_check` by default
         (a module-level function: a worker process pickles it).
     """
 
@@ -114,8 +116,9 @@ class OnlineLearner:
     def fits_started(self) -> int:
         return self._fits
 
-    def frame(self, telemetry: PolTelemetry) -> None:
-        """One more processed frame in ``telemetry``: start a fit when one is due."""
+    def frame(self, telemetry: PolTelemetry, in_use: ArmaBank | None = None) -> None:
+        """One more processed frame in ``telemetry``: start a fit when one is due (``in_use``: the
+        controllers the loop runs, which a fit may keep where it finds nothing clearly better)."""
         self._since += 1
         if self._since < self.update_frames or telemetry.count < self.min_frames:
             return
@@ -126,11 +129,12 @@ class OnlineLearner:
         self._since = 0
         self._fits += 1
         pol_m = telemetry.pol_m(self.config.window_frames)
+        current = None if in_use is None else (in_use.a.copy(), in_use.b.copy())
         if self._pool is None:
-            self._deliver(self._fit(self.config, pol_m, self.loop, self._fits))
+            self._deliver(self._fit(self.config, pol_m, self.loop, self._fits, current))
             return
         generation = self._generation
-        self._running = self._pool.submit(self._fit, self.config, pol_m, self.loop, self._fits)
+        self._running = self._pool.submit(self._fit, self.config, pol_m, self.loop, self._fits, current)
         self._running.add_done_callback(lambda future: self._on_done(future, generation))
 
     def _on_done(self, future: Future, generation: int) -> None:

@@ -289,7 +289,7 @@ class RtcNode(LoopNode):
                 self.publish_command(command_m, exposure_end_s, stamp, record=truth)
                 self.times.mark("published", k, time.time())
                 if self.learner is not None:
-                    self.learner.frame(self.telemetry)
+                    self.learner.frame(self.telemetry, self.rtc.controllers)
         self.count_processed(k, started)
 
     def _skip_stale(self, frame_index: int, age_s: float) -> None:
