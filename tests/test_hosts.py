@@ -240,13 +240,18 @@ def test_the_rtc_host_cut_off_for_half_a_second_puts_the_dm_in_its_safe_state_th
     events, commands = read_events(bag), recorded_commands(bag)
     # The DM's safe_hold and running events mark the outage in the bag.
     check_dm_held_then_loop_closed(events, commands, fault_s, 0.5, "RTC host cut 0.5 s")
-    # Frames the RTC never answered (skipped when their WFS frames reached it too old, after the
-    # link came back) are marked as a gap; DDS repairs the rest, answered late.
+    # Every frame the RTC never answered is accounted for in the record: marked as a gap (skipped
+    # when its WFS frame reached the RTC too old, after the link came back), or answered again by a
+    # safe-state hold (the RTC's watchdog holds the DM answering the last WFS frame it took, which
+    # may be one it skipped). DDS repairs the rest, answered late.
     answered = {k for _, k, safe in commands if not safe}
+    held = {k for _, k, safe in commands if safe}
     missing = set(range(min(answered), max(answered) + 1)) - answered
     gaps = [e for e in events if e.kind == EventKind.FRAME_GAP and e.topic == TOPIC_COMMAND]
-    assert all(any(e.first_missing_frame <= k <= e.last_missing_frame for e in gaps) for k in missing), events
-    print(f"RTC host cut 0.5 s: {len(missing)} frames never answered, all marked in {len(gaps)} FRAME_GAP events")
+    in_gaps = {k for k in missing if any(e.first_missing_frame <= k <= e.last_missing_frame for e in gaps)}
+    assert missing <= in_gaps | held, (sorted(missing - in_gaps - held), events)
+    print(f"RTC host cut 0.5 s: {len(missing)} frames never answered: {len(in_gaps)} marked in {len(gaps)} "
+          f"FRAME_GAP events, {len(missing - in_gaps)} answered by a safe-state hold")
 
 
 @needs_netns
