@@ -374,11 +374,11 @@ def test_a_frozen_learned_controller_matches_the_sampled_loop_model_per_mode(roo
     config = LearningConfig(kind, FIT_FRAMES, rtc["predictor_order"], None, rtc["lqg_max_lines"])
     shared = params["/**"]["ros__parameters"]
     if rtc["controller_file"]:
-        in_use = ControllerSet.load(rtc["controller_file"]).bank(loop)
+        fixed = ControllerSet.load(rtc["controller_file"]).bank(loop)
     else:
-        in_use = ControllerSet.integrators([rtc["integrator_gain"]] * shared["num_modes"], "", RATE_HZ,
+        fixed = ControllerSet.integrators([rtc["integrator_gain"]] * shared["num_modes"], "", RATE_HZ,
                                            loop.delay_frames).bank(loop)
-    a, b = learn_controller(config, pol.coefficients_m[:FIT_FRAMES], loop, current=(in_use.a, in_use.b))
+    a, b = learn_controller(config, pol.coefficients_m[:FIT_FRAMES], loop, fixed=(fixed.a, fixed.b))
     basis = PcaBasis.load(params["/**"]["ros__parameters"]["basis_file"])
     calibration = Calibration.load(rtc["calibration_file"])
     controllers = ControllerSet("predictive", a, b, basis.basis_id, RATE_HZ, loop.delay_frames)

@@ -107,23 +107,24 @@ def test_lqg_cuts_the_line_tenfold_at_1khz():
     assert residual.std() < integrator.std()
 
 
-def test_lqg_replaces_a_controller_in_use_only_where_clearly_better():
-    """Mode 0 (a line, bright): its LQG replaces the integrator in use. Mode 1 (WFS noise only): no LQG
-    is clearly better than its integrator of gain 0 (open), which stays; a fit given its own result keeps it all."""
+def test_lqg_replaces_a_fixed_controller_only_where_clearly_better():
+    """Mode 0 (a line, bright): its LQG replaces the fixed integrator. Mode 1 (WFS noise only): no LQG
+    is clearly better than its fixed integrator of gain 0 (open), which stays; given its own result
+    as the fixed controllers, a fit keeps it all (a tie is not clearly better)."""
     loop = LoopModel(1000.0, 1.5)
     rng = np.random.default_rng(5)
     pol = np.column_stack([disturbance_m(1000.0, 5000, modes=1, line_rms_m=2e-11)[:, 0]
                            + 2e-13 * rng.standard_normal(5000), 1e-11 * rng.standard_normal(5000)])
     config = LearningConfig("lqg", 5000, max_lines=1)
-    in_use = IntegratorBank([0.3, 0.0])
-    a, b = learn_controller(config, pol, loop, current=(in_use.a, in_use.b))
-    assert a.shape[1] > 1 and np.any(b[0] != in_use.b[0, 0])
-    assert not np.any(a[1]) and b[1].tolist() == [1.0] + [0.0] * (b.shape[1] - 1)  # the integrator of gain 0
-    again_a, again_b = learn_controller(config, pol, loop, current=(a, b))
+    fixed = IntegratorBank([0.3, 0.0])
+    a, b = learn_controller(config, pol, loop, fixed=(fixed.a, fixed.b))
+    assert a.shape[1] > 1 and np.any(b[0] != fixed.b[0, 0])
+    assert not np.any(a[1]) and b[1].tolist() == [1.0] + [0.0] * (b.shape[1] - 1)
+    again_a, again_b = learn_controller(config, pol, loop, fixed=(a, b))
     np.testing.assert_array_equal(again_a, a)
     np.testing.assert_array_equal(again_b, b)
-    with pytest.raises(ValueError, match="in use are for 1 modes"):
-        learn_controller(config, pol, loop, current=(in_use.a[:1], in_use.b[:1]))
+    with pytest.raises(ValueError, match="fixed controllers are for 1 modes"):
+        learn_controller(config, pol, loop, fixed=(fixed.a[:1], fixed.b[:1]))
 
 
 def test_swap_continues_the_recursion():
@@ -156,7 +157,7 @@ def test_modal_rtc_swap_updates_the_controlled_modes():
         rtc.swap_controllers(IntegratorBank([0.2]), np.zeros((4, 1)), np.zeros((4, 1)))
 
 
-def unstable_fit(config, pol_m, loop, fit_index, current):
+def unstable_fit(config, pol_m, loop, fit_index, fixed):
     """A fit proposing a gain of 1.5 on every mode (the closed loop at 1.5 frames diverges)."""
     k = pol_m.shape[1]
     try:

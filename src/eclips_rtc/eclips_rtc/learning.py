@@ -516,11 +516,18 @@ def _pol_form(a, b, plant: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return a, npoly.polyadd(np.concatenate([[1.0], -np.asarray(b, dtype=float)]), npoly.polymul(a, plant))
 
 
+# Standard errors by which an LQG must beat its mode's fixed controller on the held-out telemetry.
+# Over 5 blocks (4 degrees of freedom) a candidate no better than the reference passes one
+# standard error 19 % of the time, two 6 %: with 10 modes and a fit every 2 s, one standard error
+# let noise-driven LQGs in at faint stars (sample B, 100 Hz, M_V 10: 1.01x the integrator's residual).
+_HELD_OUT_STANDARD_ERRORS = 2.0
+
+
 def _clearly_better(pol_m: np.ndarray, candidate, reference, plant: np.ndarray, first: int,
                     blocks: int = 5) -> bool:
     """Whether the POL controller ``candidate`` ``(N, D)`` leaves a lower frame residual than ``reference``
-    (``(N, D)``, or None: no correction) on the telemetry (N,) from row ``first`` on, by more than one
-    standard error (over ``blocks`` contiguous blocks).
+    (``(N, D)``, or None: no correction) on the telemetry (N,) from row ``first`` on, by more than
+    ``_HELD_OUT_STANDARD_ERRORS`` standard errors (over ``blocks`` contiguous blocks).
 
     The residual a controller would have left is ``POL_k - (p * C)_k``. Both share the
     WFS noise of ``POL_k`` (the commands come a frame or more later, so the
@@ -536,25 +543,27 @@ def _clearly_better(pol_m: np.ndarray, candidate, reference, plant: np.ndarray, 
 
     gain = squared_residual(candidate) - squared_residual(reference)
     means = np.array([chunk.mean() for chunk in np.array_split(gain[first:], blocks)])
-    return bool(means.mean() < -means.std(ddof=1) / np.sqrt(blocks))
+    return bool(means.mean() < -_HELD_OUT_STANDARD_ERRORS * means.std(ddof=1) / np.sqrt(blocks))
 
 
 def learn_controller(config: LearningConfig, pol_m, loop: LoopModel,
-                     current: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+                     fixed: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per-mode ``(a, b)`` of the RTC's recursion, learned from POL telemetry (N, K).
 
     Parameters
     ----------
-    current : (a, b), optional
-        The recursion in use (``ArmaBank.a``, ``ArmaBank.b``, K modes). An LQG mode's new
-        controller replaces its current one only where it is clearly better on the
-        held-out telemetry; None: the reference is no correction.
+    fixed : (a, b), optional
+        The fixed recursion the loop started with (``ArmaBank.a``, ``ArmaBank.b``, K modes).
+        An LQG mode gets its LQG only where that is clearly better than its fixed
+        controller on the held-out telemetry, and its fixed controller otherwise; None:
+        the reference is no correction. Each fit decides anew against the fixed
+        controllers, never against an earlier fit (whose errors would become the bar).
 
     Raises
     ------
     ValueError
         When the telemetry does not allow the fit (too short, non-finite, no model fits),
-        or ``current`` is not for K modes.
+        or ``fixed`` is not for K modes.
     """
     pol = _as_modes(pol_m)
     plant = loop.discrete_plant()
@@ -565,18 +574,18 @@ def learn_controller(config: LearningConfig, pol_m, loop: LoopModel,
         gains = reoptimise_integrator(pol, loop)
         # A gain of 0 leaves its mode open (no recursion), as ControllerSet.bank does.
         return gains[:, None], (gains > 0).astype(float)[:, None]
-    in_use = [(np.zeros(1), np.zeros(0))] * pol.shape[1]
+    fallback = [(np.zeros(1), np.zeros(0))] * pol.shape[1]
     references = [None] * pol.shape[1]
-    if current is not None:
-        a_in_use, b_in_use = (np.atleast_2d(np.asarray(c, dtype=float)) for c in current)
-        if a_in_use.shape[0] != pol.shape[1] or b_in_use.shape[0] != pol.shape[1]:
-            raise ValueError(f"the controllers in use are for {a_in_use.shape[0]} modes, the telemetry has "
+    if fixed is not None:
+        a_fixed, b_fixed = (np.atleast_2d(np.asarray(c, dtype=float)) for c in fixed)
+        if a_fixed.shape[0] != pol.shape[1] or b_fixed.shape[0] != pol.shape[1]:
+            raise ValueError(f"the fixed controllers are for {a_fixed.shape[0]} modes, the telemetry has "
                              f"{pol.shape[1]}")
-        in_use = list(zip(a_in_use, b_in_use))
-        references = [_pol_form(a_m, b_m, plant) for a_m, b_m in in_use]
-    # Each mode's model is identified on the window but its last _HELD_OUT_FRACTION; its LQG replaces the
-    # mode's reference (the controller in use, or no correction) only if clearly better there. At a faint
-    # star, where an identified model is mostly noise, the optimised integrator a loop starts with stays.
+        fallback = list(zip(a_fixed, b_fixed))
+        references = [_pol_form(a_m, b_m, plant) for a_m, b_m in fallback]
+    # Each mode's model is identified on the window but its last _HELD_OUT_FRACTION; its LQG is used only if
+    # clearly better there than the mode's fixed controller (or no correction). At a faint star, where an
+    # identified model is mostly noise, the optimised integrator the loop started with stays.
     held_out = int(round(pol.shape[0] * (1.0 - _HELD_OUT_FRACTION)))
     rows = []
     for mode, reference in enumerate(references):
@@ -586,7 +595,7 @@ def learn_controller(config: LearningConfig, pol_m, loop: LoopModel,
             a_m, b_m = pol_controller_to_arma(num, den, plant)
             rows.append((a_m[0], b_m[0]))
         else:
-            rows.append(in_use[mode])
+            rows.append(fallback[mode])
     a = np.zeros((len(rows), max(len(a_m) for a_m, _ in rows)))
     b = np.zeros((len(rows), max(len(b_m) for _, b_m in rows)))
     for mode, (a_m, b_m) in enumerate(rows):

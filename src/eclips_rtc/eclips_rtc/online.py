@@ -48,11 +48,11 @@ def _import_learning() -> None:
 
 
 def fit_and_check(config: LearningConfig, pol_m: np.ndarray, loop: LoopModel, fit_index: int,
-                  current: tuple[np.ndarray, np.ndarray] | None = None) -> Update:
-    """One fit (``current``: the recursion in use, as ``learn_controller``) and its pole check; any fault of
-    the fit or of its result is a refusal (never raises)."""
+                  fixed: tuple[np.ndarray, np.ndarray] | None = None) -> Update:
+    """One fit (``fixed``: the loop's fixed recursion, as ``learn_controller``) and its pole check; any
+    fault of the fit or of its result is a refusal (never raises)."""
     try:
-        a, b = learn_controller(config, pol_m, loop, current)
+        a, b = learn_controller(config, pol_m, loop, fixed)
         bank = ArmaBank(a, b, loop=loop)
         config.check_delay_margin(bank.a, bank.b, loop)
     except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
@@ -84,12 +84,15 @@ class OnlineLearner:
     max_fits : int
         Fits after which the controller in use stays (frozen); 0 = no limit.
     fit : callable, optional
-        ``fit(config, pol_m, loop, fit_index, current) -> Update``, :func:`fit_and_check` by default
+        ``fit(config, pol_m, loop, fit_index, fixed) -> Update``, :func:`fit_and_check` by default
         (a module-level function: a worker process pickles it).
+    fixed : ArmaBank, optional
+        The fixed controllers the loop starts with, which a fit keeps for the modes where
+        it finds nothing clearly better (``learn_controller``).
     """
 
     def __init__(self, config: LearningConfig, loop: LoopModel, update_frames: int, min_frames: int,
-                 background: bool, fit=fit_and_check, max_fits: int = 0):
+                 background: bool, fit=fit_and_check, max_fits: int = 0, fixed: ArmaBank | None = None):
         if update_frames < 1 or min_frames < 1:
             raise ValueError(f"update_frames and min_frames must be >= 1, got {update_frames}, {min_frames}")
         self.config = config
@@ -98,6 +101,7 @@ class OnlineLearner:
         self.min_frames = int(min_frames)
         self.max_fits = int(max_fits)
         self._fit = fit
+        self._fixed = None if fixed is None else (fixed.a.copy(), fixed.b.copy())
         self._since = 0
         self._fits = 0
         self._lock = threading.Lock()
@@ -116,9 +120,8 @@ class OnlineLearner:
     def fits_started(self) -> int:
         return self._fits
 
-    def frame(self, telemetry: PolTelemetry, in_use: ArmaBank | None = None) -> None:
-        """One more processed frame in ``telemetry``: start a fit when one is due (``in_use``: the
-        controllers the loop runs, which a fit may keep where it finds nothing clearly better)."""
+    def frame(self, telemetry: PolTelemetry) -> None:
+        """One more processed frame in ``telemetry``: start a fit when one is due."""
         self._since += 1
         if self._since < self.update_frames or telemetry.count < self.min_frames:
             return
@@ -129,12 +132,11 @@ class OnlineLearner:
         self._since = 0
         self._fits += 1
         pol_m = telemetry.pol_m(self.config.window_frames)
-        current = None if in_use is None else (in_use.a.copy(), in_use.b.copy())
         if self._pool is None:
-            self._deliver(self._fit(self.config, pol_m, self.loop, self._fits, current))
+            self._deliver(self._fit(self.config, pol_m, self.loop, self._fits, self._fixed))
             return
         generation = self._generation
-        self._running = self._pool.submit(self._fit, self.config, pol_m, self.loop, self._fits, current)
+        self._running = self._pool.submit(self._fit, self.config, pol_m, self.loop, self._fits, self._fixed)
         self._running.add_done_callback(lambda future: self._on_done(future, generation))
 
     def _on_done(self, future: Future, generation: int) -> None:

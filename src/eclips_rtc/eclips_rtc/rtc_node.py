@@ -167,7 +167,8 @@ class RtcNode(LoopNode):
         learner = OnlineLearner(config, loop, update_frames=max(1, int(round(p["learning_update_period_s"]
                                                                              * p["rate_hz"]))),
                                 min_frames=max(1, int(round(p["learning_min_window_s"] * p["rate_hz"]))),
-                                background=p["timing"] == "realtime", max_fits=p["learning_max_fits"])
+                                background=p["timing"] == "realtime", max_fits=p["learning_max_fits"],
+                                fixed=self.rtc.controllers)
         return PolTelemetry(loop, num_modes, window_frames), learner
 
     def _take_update(self, frame_index: int) -> None:
@@ -289,7 +290,7 @@ class RtcNode(LoopNode):
                 self.publish_command(command_m, exposure_end_s, stamp, record=truth)
                 self.times.mark("published", k, time.time())
                 if self.learner is not None:
-                    self.learner.frame(self.telemetry, self.rtc.controllers)
+                    self.learner.frame(self.telemetry)
         self.count_processed(k, started)
 
     def _skip_stale(self, frame_index: int, age_s: float) -> None:
