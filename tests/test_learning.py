@@ -107,6 +107,21 @@ def test_lqg_cuts_the_line_tenfold_at_1khz():
     assert residual.std() < integrator.std()
 
 
+def test_lqg_commands_do_not_step_within_an_exposure():
+    """The frame residual of a 1.5-frame loop cannot see C_k = -C_{k-1}; the exposure's mean square can.
+
+    Without the step term in its cost the regulator filled the commands with a Nyquist
+    oscillation several times the correction (sample B, 100 Hz, M_V 4: 15-23 pm rms for 1-3 pm).
+    """
+    loop = LoopModel(100.0, 1.5)
+    rng = np.random.default_rng(7)
+    pol = disturbance_m(100.0, 3000, modes=1)[:, 0] + 5e-12 * rng.standard_normal(3000)
+    num, den = lqg_controller(identify_vibration_model(pol[:1000], loop.rate_hz, max_lines=2), loop)
+    f_hz, psd = welch(lfilter(num, den, pol)[1000:], fs=loop.rate_hz, nperseg=256)
+    near_nyquist = psd[f_hz >= 0.4 * loop.rate_hz].sum() / psd.sum()
+    assert near_nyquist < 0.05, near_nyquist
+
+
 def test_lqg_replaces_a_fixed_controller_only_where_clearly_better():
     """Mode 0 (a line, bright): its LQG replaces the fixed integrator. Mode 1 (WFS noise only): no LQG
     is clearly better than its fixed integrator of gain 0 (open), which stays; given its own result

@@ -370,7 +370,16 @@ def lqg_controller(model: VibrationModel, loop: LoopModel) -> tuple[np.ndarray, 
     The regulator's state is the disturbance model's plus the commands still to
     land (``len(plant) - 2`` of them): the frame residual
     ``r_{k+1} = H x_{k+1} - sum_j p_j C_{k+1-j}`` is a linear function of it and of
-    ``C_k``, and its variance is the LQ cost, plus a weight on ``C_k``: the smallest
+    ``C_k``. The LQ cost is the residual's mean square over the exposure, the DM
+    holding ``C_{k+1-j}`` for the fraction ``p_j`` of it:
+    ``sum_j p_j (phi - C_{k+1-j})^2 = r_{k+1}^2 + sum_j p_j (C_{k+1-j} - sum_i p_i C_{k+1-i})^2``.
+    The second term, the DM's step within an exposure, is what the frame residual
+    does not see: with 1.5 frames of delay (``p = [0, 1/2, 1/2]``) it is
+    ``(C_k - C_{k-1})^2 / 4``, and without it the regulator is free to put an
+    oscillation at the Nyquist frequency into the commands (sample B, 100 Hz, M_V 4:
+    commands +-50 pm for a 5 pm correction), which the frame residual cancels but
+    the coronagraph would see, and which a swap to another controller leaves on the
+    DM. Plus a weight on ``C_k``: the smallest
     of ``_COMMAND_WEIGHTS`` whose controller's recursion on the measurement
     (:func:`pol_controller_to_arma`) has no pole outside the unit circle, which the
     pole check refuses (a static gain over 1 from POL to the command has one). The
@@ -393,20 +402,33 @@ def lqg_controller(model: VibrationModel, loop: LoopModel) -> tuple[np.ndarray, 
         big_b[n, 0] = 1.0
     cost_row = np.concatenate([h @ a, -plant[2:][None, :]], axis=1) if hist else h @ a
     d = -plant[1]
+    # The step term on [C_k, C_{k-1} .. C_{k-hist}]: their p-weighted variance.
+    fractions = plant[1:]
+    step = np.diag(fractions) - np.outer(fractions, fractions)
+    step_q = np.zeros((n + hist, n + hist))
+    step_q[n:, n:] = step[1:, 1:]
+    step_s = np.zeros((n + hist, 1))
+    step_s[n:, 0] = step[1:, 0]
     k_f, _ = _kalman_gain(a, h, q, r)
     for weight in _COMMAND_WEIGHTS:
-        num, den = _lqg_for_weight(a, h, k_f, big_a, big_b, cost_row, d, weight * float(plant @ plant), hist)
+        num, den = _lqg_for_weight(a, h, k_f, big_a, big_b, (cost_row, d, step_q, step_s, step[0, 0]),
+                                   weight * float(plant @ plant), hist)
         if _recursion_radius(num, den, plant) <= 1.0:
             break
     return num, den
 
 
-def _lqg_for_weight(a, h, k_f, big_a, big_b, cost_row, d, command_weight, hist):
-    """``(num, den)`` of the LQG controller (:func:`lqg_controller`) for one weight on the command."""
+def _lqg_for_weight(a, h, k_f, big_a, big_b, cost, command_weight, hist):
+    """``(num, den)`` of the LQG controller (:func:`lqg_controller`) for one weight on the command.
+
+    ``cost``: the frame residual's row on the state and coefficient on ``C_k``, and the
+    step term's state, cross and ``C_k`` weights.
+    """
     n = a.shape[0]
-    q_lq = cost_row.T @ cost_row
-    s_lq = cost_row.T * d
-    r_lq = np.array([[d ** 2 + command_weight]])
+    cost_row, d, step_q, step_s, step_r = cost
+    q_lq = cost_row.T @ cost_row + step_q
+    s_lq = cost_row.T * d + step_s
+    r_lq = np.array([[d ** 2 + step_r + command_weight]])
     p_lq = solve_discrete_are(big_a, big_b, q_lq, r_lq, s=s_lq)
     gain = solve(r_lq + big_b.T @ p_lq @ big_b, big_b.T @ p_lq @ big_a + s_lq.T)
     k_x, k_h = gain[:, :n], gain[:, n:]
