@@ -482,8 +482,8 @@ class LearningConfig:
     delay_margin_frames : float
         A fit must also keep every mode's closed loop stable with the delay off by up
         to this many frames (checked at +-margin and +-margin/2; 0 = the nominal delay
-        only). Learned predictors are tuned to the delay: sample B at 100 Hz and M_V 0,
-        both learned controllers' loops are unstable at 1.75 frames (docs/closed_loop.md).
+        only). Learned predictors are tuned to the delay: sample B at 100 Hz and M_V 0, the
+        learned predictor's loop is unstable at 1 and at 2 frames (docs/closed_loop.md).
     """
 
     kind: str
