@@ -529,7 +529,7 @@ def _vibration_model(pol_m: np.ndarray, rate_hz: float, max_lines: int, mode: in
 _HELD_OUT_FRACTION = 0.2
 
 
-def _pol_form(a, b, plant: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def arma_to_pol_controller(a, b, plant: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """One mode's RTC recursion ``(a, b)`` as a controller on POL, ``C = (N/D) POL``: ``N = A``, ``D = B + A P``.
 
     The inverse of :func:`pol_controller_to_arma`: from ``C B = A M`` and ``M = POL - P C``.
@@ -604,7 +604,7 @@ def learn_controller(config: LearningConfig, pol_m, loop: LoopModel,
             raise ValueError(f"the fixed controllers are for {a_fixed.shape[0]} modes, the telemetry has "
                              f"{pol.shape[1]}")
         fallback = list(zip(a_fixed, b_fixed))
-        references = [_pol_form(a_m, b_m, plant) for a_m, b_m in fallback]
+        references = [arma_to_pol_controller(a_m, b_m, plant) for a_m, b_m in fallback]
     # Each mode's model is identified on the window but its last _HELD_OUT_FRACTION; its LQG is used only if
     # clearly better there than the mode's fixed controller (or no correction). At a faint star, where an
     # identified model is mostly noise, the optimised integrator the loop started with stays.
