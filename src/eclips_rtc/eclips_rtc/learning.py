@@ -405,30 +405,25 @@ def lqg_controller(model: VibrationModel, loop: LoopModel) -> tuple[np.ndarray, 
     # The step term on [C_k, C_{k-1} .. C_{k-hist}]: their p-weighted variance.
     fractions = plant[1:]
     step = np.diag(fractions) - np.outer(fractions, fractions)
-    step_q = np.zeros((n + hist, n + hist))
-    step_q[n:, n:] = step[1:, 1:]
-    step_s = np.zeros((n + hist, 1))
-    step_s[n:, 0] = step[1:, 0]
+    q_lq = cost_row.T @ cost_row
+    q_lq[n:, n:] += step[1:, 1:]
+    s_lq = cost_row.T * d
+    s_lq[n:, 0] += step[1:, 0]
+    r_lq = d ** 2 + step[0, 0]
     k_f, _ = _kalman_gain(a, h, q, r)
     for weight in _COMMAND_WEIGHTS:
-        num, den = _lqg_for_weight(a, h, k_f, big_a, big_b, (cost_row, d, step_q, step_s, step[0, 0]),
-                                   weight * float(plant @ plant), hist)
+        num, den = _lqg_for_weight(a, h, k_f, big_a, big_b, (q_lq, s_lq, r_lq + weight * float(plant @ plant)), hist)
         if _recursion_radius(num, den, plant) <= 1.0:
             break
     return num, den
 
 
-def _lqg_for_weight(a, h, k_f, big_a, big_b, cost, command_weight, hist):
-    """``(num, den)`` of the LQG controller (:func:`lqg_controller`) for one weight on the command.
-
-    ``cost``: the frame residual's row on the state and coefficient on ``C_k``, and the
-    step term's state, cross and ``C_k`` weights.
-    """
+def _lqg_for_weight(a, h, k_f, big_a, big_b, cost, hist):
+    """``(num, den)`` of the LQG controller (:func:`lqg_controller`) for one LQ ``cost``: its state, cross
+    and command weights ``(Q, S, R)``, ``R`` including the weight on the command."""
     n = a.shape[0]
-    cost_row, d, step_q, step_s, step_r = cost
-    q_lq = cost_row.T @ cost_row + step_q
-    s_lq = cost_row.T * d + step_s
-    r_lq = np.array([[d ** 2 + step_r + command_weight]])
+    q_lq, s_lq, r_lq = cost
+    r_lq = np.array([[r_lq]])
     p_lq = solve_discrete_are(big_a, big_b, q_lq, r_lq, s=s_lq)
     gain = solve(r_lq + big_b.T @ p_lq @ big_b, big_b.T @ p_lq @ big_a + s_lq.T)
     k_x, k_h = gain[:, :n], gain[:, n:]
@@ -548,7 +543,7 @@ _HELD_OUT_STANDARD_ERRORS = 2.0
 def _clearly_better(pol_m: np.ndarray, candidate, reference, plant: np.ndarray, first: int,
                     blocks: int = 5) -> bool:
     """Whether the POL controller ``candidate`` ``(N, D)`` leaves a lower frame residual than ``reference``
-    (``(N, D)``, or None: no correction) on the telemetry (N,) from row ``first`` on, by more than
+    (``(N, D)``) on the telemetry (N,) from row ``first`` on, by more than
     ``_HELD_OUT_STANDARD_ERRORS`` standard errors (over ``blocks`` contiguous blocks).
 
     The residual a controller would have left is ``POL_k - (p * C)_k``. Both share the
@@ -559,8 +554,6 @@ def _clearly_better(pol_m: np.ndarray, candidate, reference, plant: np.ndarray, 
     its own scatter, on rows the model was not fitted on.
     """
     def squared_residual(pair):
-        if pair is None:
-            return pol_m ** 2
         return (pol_m - lfilter(plant, [1.0], lfilter(pair[0], pair[1], pol_m))) ** 2
 
     gain = squared_residual(candidate) - squared_residual(reference)
@@ -596,15 +589,14 @@ def learn_controller(config: LearningConfig, pol_m, loop: LoopModel,
         gains = reoptimise_integrator(pol, loop)
         # A gain of 0 leaves its mode open (no recursion), as ControllerSet.bank does.
         return gains[:, None], (gains > 0).astype(float)[:, None]
-    fallback = [(np.zeros(1), np.zeros(0))] * pol.shape[1]
-    references = [None] * pol.shape[1]
-    if fixed is not None:
-        a_fixed, b_fixed = (np.atleast_2d(np.asarray(c, dtype=float)) for c in fixed)
-        if a_fixed.shape[0] != pol.shape[1] or b_fixed.shape[0] != pol.shape[1]:
-            raise ValueError(f"the fixed controllers are for {a_fixed.shape[0]} modes, the telemetry has "
-                             f"{pol.shape[1]}")
-        fallback = list(zip(a_fixed, b_fixed))
-        references = [arma_to_pol_controller(a_m, b_m, plant) for a_m, b_m in fallback]
+    if fixed is None:  # no correction: a = 0, no recursion
+        fixed = (np.zeros((pol.shape[1], 1)), np.zeros((pol.shape[1], 0)))
+    a_fixed, b_fixed = (np.atleast_2d(np.asarray(c, dtype=float)) for c in fixed)
+    if a_fixed.shape[0] != pol.shape[1] or b_fixed.shape[0] != pol.shape[1]:
+        raise ValueError(f"the fixed controllers are for {a_fixed.shape[0]} modes, the telemetry has "
+                         f"{pol.shape[1]}")
+    fallback = list(zip(a_fixed, b_fixed))
+    references = [arma_to_pol_controller(a_m, b_m, plant) for a_m, b_m in fallback]
     # Each mode's model is identified on the window but its last _HELD_OUT_FRACTION; its LQG is used only if
     # clearly better there than the mode's fixed controller (or no correction). At a faint star, where an
     # identified model is mostly noise, the optimised integrator the loop started with stays.
