@@ -7,7 +7,9 @@ observe the loop with a probe node on its domain (``docs/faults.md``).
 """
 import dataclasses
 import math
+import os
 import re
+import signal
 import threading
 import time
 
@@ -210,6 +212,39 @@ def test_a_frame_too_old_to_correct_is_skipped_and_the_next_fresh_one_answered(s
         rtc.destroy_node()
 
 
+def test_a_new_rtc_whose_stream_stops_before_its_first_command_sends_no_safe_state(small_run, ros_context):
+    """Nothing to hold yet: a flat "hold" would undo the shape an earlier RTC left on the DM."""
+    from eclips_rtc.rtc_node import RtcNode
+    rtc = RtcNode(context=ros_context, parameter_overrides=node_parameters(
+        str(small_run), "rtc", {"timing": "realtime", "max_frame_age_frames": 3.0}))
+    sent = []
+    rtc.cmd_pub.publish = sent.append
+    rtc.state = "running"
+    codec = WireCodec(WfsFrame)
+    period_s = 1.0 / SMALL["rate_hz"]
+
+    def frame(index: int, age_frames: float) -> dict:
+        end_s = time.time() - age_frames * period_s
+        return codec.decode(codec.encode({"frame_index": index, "exposure_start_s": end_s - period_s,
+                                          "exposure_s": period_s, "image_e": rtc.rtc.calibration.reference_image}))
+    try:
+        rtc.on_image(frame(0, age_frames=5.0))   # skipped: arms the watchdog, sends nothing
+        # The real-time thread wakes 3 frames later and finds the stream stopped.
+        assert wait_for(lambda: "before this RTC's first command" in rtc.last_message, 2.0), rtc.last_message
+        time.sleep(5 * period_s)
+        assert sent == [] and rtc.state == "running"
+        fresh = frame(1, age_frames=0.2)
+        rtc.on_image(fresh)
+        assert [(c["answers_frame_index"], c["safe_state"]) for c in sent] == [(1, False)]
+        assert "clean state" in rtc.last_message
+        # From the clean state: one integrator step from zero.
+        estimate_m = sent[0]["estimate_m"][:rtc.rtc.num_modes]
+        np.testing.assert_allclose(sent[0]["values_m"], _integrator_gains(small_run) * estimate_m, rtol=1e-9,
+                                   atol=1e-20)
+    finally:
+        rtc.destroy_node()
+
+
 @dataclasses.dataclass
 class Command:
     stamp_s: float
@@ -253,6 +288,10 @@ class Probe:
             self.residuals[msg.answers_frame_index] = np.array(msg.estimate_m)
         self.commands.append(Command(seconds_from_stamp(msg.header.stamp), msg.frame_index,
                                      msg.answers_frame_index, msg.safe_state, np.array(msg.values_m)))
+
+    def command_writers(self) -> set[bytes]:
+        """The endpoint ids of the command writers the probe has discovered (a killed RTC's until its lease ends)."""
+        return {bytes(info.endpoint_gid) for info in self.node.get_publishers_info_by_topic(TOPIC_COMMAND)}
 
     def loop_commands(self, since: int = 0) -> list[Command]:
         return [c for c in self.commands[since:] if not c.safe_state]
@@ -426,12 +465,24 @@ def test_rtc_killed_dm_holds_and_the_restarted_rtc_closes_from_a_clean_state(sma
     last_answered = probe.surfaces[-1][1]
 
     # The probe sees the new RTC's commands once the two have discovered each other,
-    # which took up to 1.5 s here while the RTC had already started: if it missed the
-    # first command, the RTC is killed and restarted again (the behaviour under test
-    # is the same; only its observation raced).
+    # which took up to 1.5 s here, and the RTC commands as soon as WFS frames reach it:
+    # in CI the probe missed the first command of three restarts in a row. So the WFS is
+    # down while the new RTC starts (a new RTC sends nothing before its first frame),
+    # until the probe has seen the new RTC's command writer and a second more for the
+    # RTC to match the probe's reader; then the WFS starts again. (Pausing the WFS or
+    # the telescope with SIGSTOP instead left the new RTC without frames for 120 s in
+    # two restarts of five, and the telescope's catch-up after a pause sent frames too
+    # old to answer.) Should the probe still miss the first command, the RTC is
+    # restarted again (the behaviour under test is the same; only its observation raced).
     for attempt in range(3):
         restarted = len(probe.commands)
+        writers = probe.command_writers()
+        supervisor.kill_node("wfs")
         supervisor.restart_node("rtc")
+        assert wait_for(lambda: probe.command_writers() - writers, START_S), "the probe never saw the new RTC"
+        time.sleep(1.0)
+        assert not probe.loop_commands(restarted), "the new RTC commanded with no WFS"
+        supervisor.restart_node("wfs")
         assert wait_for(lambda: len(probe.loop_commands(restarted)) >= 20, START_S), "the restarted RTC sent no command"
         first = probe.loop_commands(restarted)[0]
         seen = first.frame_index == 0 and wait_for(lambda: first.answers_frame_index in probe.residuals, 1.0)

@@ -11,7 +11,9 @@ Faults (``docs/faults.md``, logic in ``safety.py``):
 - ``realtime`` only: when no WFS frame came for ``wfs_timeout_frames`` periods, the
   RTC enters ``safe_hold`` or ``safe_bleed`` and sends the DM a safe-state command
   every frame; the next WFS frame closes the loop again from the command the DM
-  holds. (In lockstep, time stops with the frames: a dead WFS stalls the loop.)
+  holds. An RTC that has sent no command yet sends none then: it holds nothing,
+  and the DM keeps the shape an earlier RTC left. (In lockstep, time stops with
+  the frames: a dead WFS stalls the loop.)
 - ``realtime`` only: a WFS frame older than ``max_frame_age_frames`` at arrival is
   skipped (no command; the DM holds; counted late and skipped), and so is every
   older frame still queued behind it: the RTC answers the newest one (it catches
@@ -399,6 +401,16 @@ class RtcNode(LoopNode):
             if silence_s is None:
                 self.call_at(max(self.watchdog.deadline_s, now_s), self._watch)
                 return
+            if self.command_index == 0:
+                # An RTC that has not commanded yet (its first frames all skipped as too
+                # old) has nothing to hold: its "last command" would be a flat one, and the
+                # DM keeps the shape an earlier RTC left. The next frame re-arms the watch.
+                self._watching = False
+                self.warn("wfs_stopped", f"WFS stream stopped: no frame for {silence_s * 1e3:.1f} ms "
+                                         f"({silence_s / self.period_s:.2f} frames) after frame "
+                                         f"{self.last_wfs_index}, before this RTC's first command: no "
+                                         f"safe-state command, the DM keeps its shape")
+                return
             self._enter_safe_state(silence_s)
             self.call_at(now_s + self.period_s, self._watch)
 
@@ -421,8 +433,9 @@ class RtcNode(LoopNode):
         self.divergence.reset()
         left = self.state
         self.state = RUNNING
+        held = "the command the DM holds" if self.command_index else "a clean state (no command sent yet)"
         self.warn("wfs_resumed", f"WFS frames again from frame {frame_index} after {outage_s * 1e3:.1f} ms "
-                                 f"(left {left}); loop closed from the command the DM holds")
+                                 f"(left {left}); loop closed from {held}")
         self.publish_status()
 
     def _open_loop(self, frame_index: int, rms_m: float, exposure_end_s: float, stamp: dict, record: dict) -> None:
