@@ -185,6 +185,18 @@ def test_bleed_factor_outside_the_open_interval_is_refused_by_name(small_run, ro
             str(small_run), "rtc", {"bleed_factor_per_frame": 1.0}))
 
 
+def _reference_frames(rtc):
+    """Maker of WFS frames of the reference image, ``age_frames`` old, as ``rtc`` takes them
+    (decoded from the bytes the WFS publishes)."""
+    codec = WireCodec(WfsFrame)
+
+    def frame(index: int, age_frames: float) -> dict:
+        end_s = time.time() - age_frames * PERIOD_S
+        return codec.decode(codec.encode({"frame_index": index, "exposure_start_s": end_s - PERIOD_S,
+                                          "exposure_s": PERIOD_S, "image_e": rtc.rtc.calibration.reference_image}))
+    return frame
+
+
 def test_a_frame_too_old_to_correct_is_skipped_and_the_next_fresh_one_answered(small_run, ros_context):
     from eclips_rtc.rtc_node import RtcNode
     rtc = RtcNode(context=ros_context, parameter_overrides=node_parameters(
@@ -192,14 +204,7 @@ def test_a_frame_too_old_to_correct_is_skipped_and_the_next_fresh_one_answered(s
     sent = []
     rtc.cmd_pub.publish = sent.append
     rtc.state = "running"
-    codec = WireCodec(WfsFrame)
-    period_s = 1.0 / SMALL["rate_hz"]
-
-    def frame(index: int, age_frames: float) -> dict:
-        """A WFS frame as the RTC takes it: decoded from the bytes the WFS publishes."""
-        end_s = time.time() - age_frames * period_s
-        return codec.decode(codec.encode({"frame_index": index, "exposure_start_s": end_s - period_s,
-                                          "exposure_s": period_s, "image_e": rtc.rtc.calibration.reference_image}))
+    frame = _reference_frames(rtc)
     try:
         rtc.on_image(frame(0, age_frames=0.2))
         rtc.on_image(frame(1, age_frames=3.5))
@@ -220,18 +225,12 @@ def test_a_new_rtc_whose_stream_stops_before_its_first_command_sends_no_safe_sta
     sent = []
     rtc.cmd_pub.publish = sent.append
     rtc.state = "running"
-    codec = WireCodec(WfsFrame)
-    period_s = 1.0 / SMALL["rate_hz"]
-
-    def frame(index: int, age_frames: float) -> dict:
-        end_s = time.time() - age_frames * period_s
-        return codec.decode(codec.encode({"frame_index": index, "exposure_start_s": end_s - period_s,
-                                          "exposure_s": period_s, "image_e": rtc.rtc.calibration.reference_image}))
+    frame = _reference_frames(rtc)
     try:
         rtc.on_image(frame(0, age_frames=5.0))   # skipped: arms the watchdog, sends nothing
         # The real-time thread wakes 3 frames later and finds the stream stopped.
         assert wait_for(lambda: "before this RTC's first command" in rtc.last_message, 2.0), rtc.last_message
-        time.sleep(5 * period_s)
+        time.sleep(5 * PERIOD_S)
         assert sent == [] and rtc.state == "running"
         fresh = frame(1, age_frames=0.2)
         rtc.on_image(fresh)
