@@ -1,15 +1,15 @@
 """The transient a controller swap leaves, in the sampled-loop model, for two ways of loading the past.
 
-The RTC swaps a learned controller in by loading the loop's measured and commanded past into
-the new recursion (``ArmaBank.load_history``). This replays a recorded run's pseudo-open-loop
-telemetry (disturbance plus WFS noise, controller-independent) through the sampled loop of
-``transfer.py`` (plant ``LoopModel.discrete_plant``): the run's fixed controllers until
-``--swap-s``, then the controller learned on the telemetry before it (as the RTC learns it),
-its past loaded either
+This replays a recorded run's pseudo-open-loop telemetry (disturbance plus WFS noise,
+controller-independent) through the sampled loop of ``transfer.py`` (plant
+``LoopModel.discrete_plant``): the run's fixed controllers until ``--swap-s``, then the
+controller learned on the telemetry before it (as the RTC learns it), its past loaded either
 
-- ``measured``: the measurements and commands the loop made (what the RTC does), or
 - ``own``: the past the new controller would have made on the same POL
-  (``C = (N/D) POL`` over the window, ``M = POL - p * C``),
+  (``ArmaBank.load_pol_history``: ``C = (N/D) POL`` over the window, ``M = POL - p * C``),
+  what the RTC does, or
+- ``measured``: the measurements and commands the loop made (``ArmaBank.load_history``),
+  what the RTC did before 2026-12-21,
 
 and prints, per way, the largest frame residual of any mode in the ``--after-s`` after the
 swap and the mean rms over the modes from 0.1 s after it; beside them the fixed controllers
@@ -29,20 +29,12 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-from scipy.signal import lfilter
 
 from eclips_analysis.runs import load_run
 from eclips_rtc.controllers import ArmaBank
-from eclips_rtc.learning import LearningConfig, arma_to_pol_controller, learn_controller
+from eclips_rtc.learning import LearningConfig, learn_controller
 from eclips_rtc.rtc import ControllerSet
 from eclips_rtc.transfer import LoopModel
-
-
-def own_history(bank: ArmaBank, pol_m: np.ndarray, plant: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(measurements, commands) (N, K) the recursion ``bank`` would have made on ``pol_m`` (N, K)."""
-    commands = np.column_stack([lfilter(*arma_to_pol_controller(bank.a[m], bank.b[m], plant), pol_m[:, m])
-                                for m in range(bank.num_modes)])
-    return pol_m - lfilter(plant, [1.0], commands, axis=0), commands
 
 
 def replay(pol_m: np.ndarray, loop: LoopModel, fixed: ArmaBank, swap: tuple | None) -> np.ndarray:
@@ -54,8 +46,10 @@ def replay(pol_m: np.ndarray, loop: LoopModel, fixed: ArmaBank, swap: tuple | No
     for k in range(pol_m.shape[0]):
         if swap is not None and k == swap[0]:
             bank = swap[1]
-            past = (measurements[:k], commands[:k]) if swap[2] == "measured" else own_history(bank, pol_m[:k], plant)
-            bank.load_history(*past)
+            if swap[2] == "measured":
+                bank.load_history(measurements[:k], commands[:k])
+            else:
+                bank.load_pol_history(pol_m[:k], plant)
         measurements[k] = pol_m[k] - sum(plant[j] * commands[k - j] for j in range(1, plant.size) if k >= j)
         commands[k] = bank.update(measurements[k])
     return measurements

@@ -306,12 +306,16 @@ def test_the_rtc_refuses_impossible_learning_settings_at_start(root, tmp_path, c
 def test_realtime_learned_controller_fits_in_the_worker_and_swaps(root, kind):
     """Fits every second, the first once 2 s of telemetry is there (the LQG identifies its models on
     80 % of the window and needs 128 frames): a WFS outage (the machine is shared) resets the
-    telemetry, so a short first window leaves time for a swap in 12 s whatever happens."""
+    telemetry, so a short first window leaves time for a swap in 12 s whatever happens. The RTC here
+    declares the WFS stream stopped after 20 frames of silence, not 3: with the LQG's fits (seconds
+    each) in the worker beside the loop, the 3-frame watchdog tripped every 1-3 s on this 2-core
+    machine, and every outage drops the fit in progress (twice in three runs no fit survived 24 s)."""
     # An LQG fit takes seconds in the worker (up to 10 s on 250 frames, measured), the others milliseconds.
     duration_s = 2 * REALTIME_S if kind == "lqg" else REALTIME_S
     params_file = _prepare(root, f"realtime_{kind}", duration_s=duration_s, timing="realtime", learning=kind,
                            magnitude_v=REALTIME_MAGNITUDE_V,
-                           rtc={"learning_update_period_s": 1.0, "learning_min_window_s": 2.0})
+                           rtc={"learning_update_period_s": 1.0, "learning_min_window_s": 2.0,
+                                "wfs_timeout_frames": 20})
     workers = {}
 
     def watch(pid):

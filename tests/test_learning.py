@@ -6,6 +6,9 @@ a first-order continuum plus a damped 16.5 Hz line (sample B's PC1 vibration).
 """
 from __future__ import annotations
 
+import os
+import time
+
 import numpy as np
 import pytest
 from scipy.signal import lfilter, welch
@@ -142,22 +145,45 @@ def test_lqg_replaces_a_fixed_controller_only_where_clearly_better():
         learn_controller(config, pol, loop, fixed=(fixed.a[:1], fixed.b[:1]))
 
 
-def test_swap_continues_the_recursion():
-    """A bank swapped in with the loop's past gives the commands it would have given all along."""
+def _closed_loop(bank: ArmaBank, pol_m: np.ndarray, plant: np.ndarray, telemetry=None) -> np.ndarray:
+    """Commands (N, K) of ``bank`` in the sampled loop on ``pol_m`` (N, K), from rest."""
+    commands = np.zeros_like(pol_m)
+    for k in range(pol_m.shape[0]):
+        m = pol_m[k] - sum(plant[j] * commands[k - j] for j in range(1, plant.size) if k >= j)
+        commands[k] = bank.update(m)
+        if telemetry is not None:
+            telemetry.add(m, commands[k])
+    return commands
+
+
+def test_swap_continues_from_the_past_the_new_recursion_would_have_made():
+    """A bank swapped in on the loop's POL gives the commands it would have given had it run the loop
+    all along; loading the measured past (another controller's) instead does not, for a recursion
+    with poles of its own."""
     loop = LoopModel(100.0, 1.5)
+    plant = loop.discrete_plant()
     rng = np.random.default_rng(3)
     a, b = rng.normal(0, 0.1, (2, 3)), np.array([[0.5, 0.2, 0.1], [0.4, 0.1, 0.0]])
-    reference, swapped = ArmaBank(a, b), ArmaBank([[0.3], [0.3]], [[1.0], [1.0]])
+    pol = rng.normal(size=(40, 2))
+    own_all_along = _closed_loop(ArmaBank(a, b, loop), pol, plant)
     telemetry = PolTelemetry(loop, 2, 50)
-    measurements = rng.normal(size=(40, 2))
-    for m in measurements[:30]:
-        telemetry.add(m, reference.update(m))
+    outgoing = ArmaBank([[0.3], [0.3]], [[1.0], [1.0]])
+    commands = _closed_loop(outgoing, pol[:30], plant, telemetry)
+    np.testing.assert_allclose(telemetry.pol_m(), pol[:30], rtol=1e-12, atol=1e-15)
     swapped = ArmaBank(a, b)
-    swapped.load_history(telemetry.measurements_m(), telemetry.commands_m())
-    for m in measurements[30:]:
-        np.testing.assert_allclose(swapped.update(m), reference.update(m), rtol=1e-14)
+    swapped.load_pol_history(telemetry.pol_m(), plant)
+    # With the same measurement, the swapped bank's next command is the one of its own run.
+    m_own = pol[30] - sum(plant[j] * own_all_along[30 - j] for j in range(1, plant.size))
+    np.testing.assert_allclose(swapped.update(m_own), own_all_along[30], rtol=1e-10)
+    measured = ArmaBank(a, b)
+    measured.load_history(telemetry.measurements_m(), commands)
+    assert not np.allclose(measured.update(m_own), own_all_along[30], rtol=1e-3)
     with pytest.raises(ValueError, match="measurements_m must be"):
         swapped.load_history(np.zeros((5, 3)), np.zeros((5, 2)))
+    with pytest.raises(ValueError, match="pol_m must be"):
+        swapped.load_pol_history(np.zeros((5, 3)), plant)
+    with pytest.raises(ValueError, match="non-finite"):
+        swapped.load_pol_history(np.full((5, 2), np.nan), plant)
 
 
 def test_modal_rtc_swap_updates_the_controlled_modes():
@@ -166,10 +192,11 @@ def test_modal_rtc_swap_updates_the_controlled_modes():
 
     rtc = ModalRtc(Calibration(), IntegratorBank([0.3, 0.0]))
     assert rtc.controlled.tolist() == [True, False]
-    rtc.swap_controllers(IntegratorBank([0.2, 0.1]), np.zeros((4, 2)), np.zeros((4, 2)))
+    plant = LoopModel(100.0, 1.5).discrete_plant()
+    rtc.swap_controllers(IntegratorBank([0.2, 0.1]), np.zeros((4, 2)), plant)
     assert rtc.controlled.tolist() == [True, True]
     with pytest.raises(ValueError, match="to replace 2"):
-        rtc.swap_controllers(IntegratorBank([0.2]), np.zeros((4, 1)), np.zeros((4, 1)))
+        rtc.swap_controllers(IntegratorBank([0.2]), np.zeros((4, 1)), plant)
 
 
 def unstable_fit(config, pol_m, loop, fit_index, fixed):
@@ -255,3 +282,29 @@ def test_background_learner_delivers_from_a_worker_process():
         assert learner.take() is None
     finally:
         learner.close()
+
+
+def slow_fit(config, pol_m, loop, fit_index, fixed):
+    """A fit that takes a minute (an LQG's takes seconds beside a loop)."""
+    time.sleep(60.0)
+
+
+def test_closing_the_learner_stops_a_fit_in_progress():
+    """The RTC closes its learner as it stops: waiting for a long fit outlasted its stop timeout."""
+    loop = LoopModel(100.0, 1.5)
+    learner = OnlineLearner(LearningConfig("learned_predictor", 100), loop, update_frames=1, min_frames=1,
+                            background=True, fit=slow_fit)
+    telemetry = PolTelemetry(loop, 1, 100)
+    telemetry.add(np.zeros(1), np.zeros(1))
+    worker_pid = learner._worker_pid.result(timeout=60)
+    learner.frame(telemetry)
+    assert learner.fits_started == 1
+    time.sleep(0.5)
+    assert not learner._running.done()
+    started = time.monotonic()
+    learner.close()
+    assert time.monotonic() - started < 10.0
+    with pytest.raises(ProcessLookupError):
+        os.kill(worker_pid, 0)
+    update = learner.take()   # the stopped fit is a refusal, never a controller
+    assert update.bank is None and "fit worker failed" in update.refused

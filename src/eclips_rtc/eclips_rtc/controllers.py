@@ -11,6 +11,8 @@ is ``a = [g]``, ``b = [1]``; a leaky integrator has ``b = [1 - leak]``.
 from __future__ import annotations
 
 import numpy as np
+from numpy.polynomial import polynomial as npoly
+from scipy.signal import lfilter
 
 from eclips_rtc.transfer import LoopModel, closed_loop_poles
 
@@ -20,6 +22,16 @@ _POLE_TOLERANCE = 1e-9
 # sum(a) below this fraction of max |a_m| is a controller with no static gain
 # (e.g. a pure differentiator): restart_from cannot find its steady measurement.
 _STEADY_STATE_TOLERANCE = 1e-9
+
+
+def arma_to_pol_controller(a, b, plant: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One mode's RTC recursion ``(a, b)`` as a controller on POL, ``C = (N/D) POL``: ``N = A``, ``D = B + A P``.
+
+    From ``C B = A M`` and ``M = POL - P C`` (``plant`` P, ``LoopModel.discrete_plant``);
+    the inverse is ``learning.pol_controller_to_arma``.
+    """
+    a = np.asarray(a, dtype=float)
+    return a, npoly.polyadd(np.concatenate([[1.0], -np.asarray(b, dtype=float)]), npoly.polymul(a, plant))
 
 
 class ArmaBank:
@@ -124,6 +136,28 @@ class ArmaBank:
         n_c = min(c.shape[0], self._commands.shape[1])
         self._measurements[:, :n_m] = m[::-1][:n_m].T
         self._commands[:, :n_c] = c[::-1][:n_c].T
+
+    def load_pol_history(self, pol_m, plant: np.ndarray) -> None:
+        """Continue the recursion from the past it would have made in the loop on ``pol_m`` (N, K), oldest first.
+
+        For a controller swapped in while the loop runs: its commands over the window
+        are ``C = (N/D) POL`` (:func:`arma_to_pol_controller`, from rest at the first
+        row), its measurements ``M = POL - P C`` (``plant`` P), and its next command is
+        the one it would give had it run the loop all along. Loading the measured past
+        instead (:meth:`load_history`) starts a recursion with poles of its own from a
+        state it would not have reached, and its free response from there is a
+        transient (``benchmarks/swap_transient.py``). The DM still holds the outgoing
+        controller's command: the measurements after the swap carry the difference.
+        """
+        pol = np.asarray(pol_m, dtype=float)
+        if pol.ndim != 2 or pol.shape[1] != self.num_modes:
+            raise ValueError(f"pol_m must be (N, {self.num_modes}), got shape {pol.shape}")
+        if not np.all(np.isfinite(pol)):
+            raise ValueError("pol_m has non-finite values")
+        commands = np.zeros_like(pol)
+        for mode in range(self.num_modes):
+            commands[:, mode] = lfilter(*arma_to_pol_controller(self.a[mode], self.b[mode], plant), pol[:, mode])
+        self.load_history(pol - lfilter(plant, [1.0], commands, axis=0), commands)
 
     def update(self, measurement) -> np.ndarray:
         """Take ``M_k`` (K,) and return ``C_k`` (K,)."""

@@ -35,6 +35,7 @@ from scipy.ndimage import median_filter
 from scipy.optimize import minimize
 from scipy.signal import find_peaks, lfilter, ss2tf, welch
 
+from .controllers import arma_to_pol_controller
 from .optimize import ResidualModel, optimize_integrator
 from .transfer import LoopModel, is_stable, wfs_tf
 
@@ -522,15 +523,6 @@ def _vibration_model(pol_m: np.ndarray, rate_hz: float, max_lines: int, mode: in
 
 # Fraction of the telemetry window an LQG's model is checked on, after being identified on the rest.
 _HELD_OUT_FRACTION = 0.2
-
-
-def arma_to_pol_controller(a, b, plant: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """One mode's RTC recursion ``(a, b)`` as a controller on POL, ``C = (N/D) POL``: ``N = A``, ``D = B + A P``.
-
-    The inverse of :func:`pol_controller_to_arma`: from ``C B = A M`` and ``M = POL - P C``.
-    """
-    a = np.asarray(a, dtype=float)
-    return a, npoly.polyadd(np.concatenate([[1.0], -np.asarray(b, dtype=float)]), npoly.polymul(a, plant))
 
 
 # Standard errors by which an LQG must beat its mode's fixed controller on the held-out telemetry.

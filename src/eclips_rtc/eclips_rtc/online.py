@@ -21,8 +21,10 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 import threading
 from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,8 +45,10 @@ class Update:
     refused: str = ""
 
 
-def _import_learning() -> None:
-    """The worker's first job, at start: the fitting code imported (this module's imports) before any fit."""
+def _import_learning() -> int:
+    """The worker's first job, at start: the fitting code imported (this module's imports) before any
+    fit. Returns the worker's process id (:meth:`OnlineLearner.close` stops it)."""
+    return os.getpid()
 
 
 def fit_and_check(config: LearningConfig, pol_m: np.ndarray, loop: LoopModel, fit_index: int,
@@ -62,6 +66,8 @@ def fit_and_check(config: LearningConfig, pol_m: np.ndarray, loop: LoopModel, fi
 
 # The worker's niceness: its imports and fits yield the cores to the loop's threads.
 _WORKER_NICENESS = 10
+# Bound on the wait for the worker's pid: a fit runs after the worker's first job, which gives it.
+_WORKER_START_S = 5.0
 
 
 def _start_worker() -> None:
@@ -114,7 +120,7 @@ class OnlineLearner:
             # 2 s) inside a frame callback stalled a real-time loop by 83 ms (bench_controller_swap).
             self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
                                              initializer=_start_worker)
-            self._pool.submit(_import_learning)
+            self._worker_pid = self._pool.submit(_import_learning)
 
     @property
     def fits_started(self) -> int:
@@ -168,6 +174,19 @@ class OnlineLearner:
             self._generation += 1
 
     def close(self) -> None:
-        """Stop the worker (waits for a fit in progress: a worker left behind leaks its semaphores)."""
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
+        """Stop the worker, and with it a fit in progress, whose outcome no loop will take.
+
+        An LQG fit takes seconds (6 s on 231 frames of 10 modes here, longer at the
+        worker's niceness beside a running loop): waiting for it outlasted the node's
+        stop timeout, and the supervisor killed the whole process (SIGKILL). The worker
+        running a fit is stopped (SIGTERM); the pool is then shut down and joined, so
+        that no worker is left behind.
+        """
+        if self._pool is None:
+            return
+        if self._running is not None and not self._running.done():
+            try:
+                os.kill(self._worker_pid.result(timeout=_WORKER_START_S), signal.SIGTERM)
+            except (TimeoutError, BrokenProcessPool, ProcessLookupError):
+                pass   # no worker to stop: it never started, or is gone already
+        self._pool.shutdown(wait=True, cancel_futures=True)

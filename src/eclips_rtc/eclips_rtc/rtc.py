@@ -146,15 +146,13 @@ class ModalRtc:
     def reset(self) -> None:
         self.controllers.reset()
 
-    def swap_controllers(self, controllers: ArmaBank, measurements_m, commands_m) -> None:
-        """Replace the controllers between two frames, continuing from the loop's past (``ArmaBank.load_history``).
-
-        ``measurements_m``, ``commands_m``: (N, K), oldest first, the frames the
-        current controllers processed.
+    def swap_controllers(self, controllers: ArmaBank, pol_m, plant: np.ndarray) -> None:
+        """Replace the controllers between two frames, continuing from the past they would have made
+        on the loop's pseudo-open-loop ``pol_m`` (N, K), oldest first (``ArmaBank.load_pol_history``).
         """
         if controllers.num_modes != self.num_modes:
             raise ValueError(f"{controllers.num_modes} controllers to replace {self.num_modes}")
-        controllers.load_history(measurements_m, commands_m)
+        controllers.load_pol_history(pol_m, plant)
         self._set_controllers(controllers)
 
     def restart_from(self, command_m: np.ndarray) -> None:

@@ -184,7 +184,7 @@ class RtcNode(LoopNode):
             message = f"{what} refused: {update.refused}; the controllers in use stay"
             self.get_logger().warning(message)
         else:
-            self.rtc.swap_controllers(update.bank, self.telemetry.measurements_m(), self.telemetry.commands_m())
+            self.rtc.swap_controllers(update.bank, self.telemetry.pol_m(), self.telemetry.plant)
             self.controller_updates += 1
             message = f"{what} swapped in at WFS frame {frame_index}"
             self.get_logger().info(message)
