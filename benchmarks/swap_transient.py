@@ -6,8 +6,8 @@ controller-independent) through the sampled loop of ``transfer.py`` (plant
 controller learned on the telemetry before it (as the RTC learns it), its past loaded either
 
 - ``own``: the past the new controller would have made on the same POL
-  (``ArmaBank.load_pol_history``: ``C = (N/D) POL`` over the window, ``M = POL - p * C``),
-  what the RTC does, or
+  (``ArmaBank.load_pol_history``: ``C = (N/D) POL`` over the new loop's settling span,
+  ``ArmaBank.settling_frames``, ``M = POL - p * C``), what the RTC does, or
 - ``measured``: the measurements and commands the loop made (``ArmaBank.load_history``),
   what the RTC did before 2026-12-21,
 
@@ -49,7 +49,7 @@ def replay(pol_m: np.ndarray, loop: LoopModel, fixed: ArmaBank, swap: tuple | No
             if swap[2] == "measured":
                 bank.load_history(measurements[:k], commands[:k])
             else:
-                bank.load_pol_history(pol_m[:k], plant)
+                bank.load_pol_history(pol_m[max(0, k - bank.settling_frames(loop)):k], plant)
         measurements[k] = pol_m[k] - sum(plant[j] * commands[k - j] for j in range(1, plant.size) if k >= j)
         commands[k] = bank.update(measurements[k])
     return measurements

@@ -178,6 +178,15 @@ def test_swap_continues_from_the_past_the_new_recursion_would_have_made():
     measured = ArmaBank(a, b)
     measured.load_history(telemetry.measurements_m(), commands)
     assert not np.allclose(measured.update(m_own), own_all_along[30], rtol=1e-3)
+    # The settling span is enough: the start from rest is forgotten by then.
+    long_pol = rng.normal(size=(3000, 2))
+    span = swapped.settling_frames(loop)
+    assert swapped.b.shape[1] <= span < 3000
+    whole, last = ArmaBank(a, b), ArmaBank(a, b)
+    whole.load_pol_history(long_pol, plant)
+    last.load_pol_history(long_pol[-span:], plant)
+    np.testing.assert_allclose(last.update(m_own), whole.update(m_own), rtol=0, atol=1e-2 * np.abs(a).sum())
+    assert IntegratorBank([0.0, 0.0]).settling_frames(loop) == plant.size
     with pytest.raises(ValueError, match="measurements_m must be"):
         swapped.load_history(np.zeros((5, 3)), np.zeros((5, 2)))
     with pytest.raises(ValueError, match="pol_m must be"):

@@ -14,7 +14,7 @@ import numpy as np
 from numpy.polynomial import polynomial as npoly
 from scipy.signal import lfilter
 
-from eclips_rtc.transfer import LoopModel, closed_loop_poles
+from eclips_rtc.transfer import LoopModel, closed_loop_poles, pole_radius
 
 # Controller poles may sit on the unit circle (the integrator's z = 1) but not
 # outside it; the tolerance absorbs np.roots round-off for b1 = 1.
@@ -136,6 +136,24 @@ class ArmaBank:
         n_c = min(c.shape[0], self._commands.shape[1])
         self._measurements[:, :n_m] = m[::-1][:n_m].T
         self._commands[:, :n_c] = c[::-1][:n_c].T
+
+    def settling_frames(self, loop: LoopModel, tolerance: float = 1e-3) -> int:
+        """Frames after which the slowest mode's closed-loop free response is below ``tolerance`` of its start.
+
+        The span of POL :meth:`load_pol_history` needs: its start from rest is forgotten
+        by then. At least the recursion's and the plant's lengths; every frame (the whole
+        window) for a controlled mode whose closed loop is on the edge of stability (pole
+        modulus >= 1 - 1e-9).
+        """
+        shortest = max(self.a.shape[1], self.b.shape[1], loop.discrete_plant().size)
+        # An uncontrolled mode (a = 0) commands 0 from rest whatever its poles.
+        radius = max((pole_radius(loop, self.a[m], self.b[m]) for m in range(self.num_modes)
+                      if np.any(self.a[m])), default=0.0)
+        if radius <= 0.0:
+            return shortest
+        if radius >= 1.0 - 1e-9:
+            return np.iinfo(np.int64).max
+        return shortest + int(np.ceil(np.log(tolerance) / np.log(radius)))
 
     def load_pol_history(self, pol_m, plant: np.ndarray) -> None:
         """Continue the recursion from the past it would have made in the loop on ``pol_m`` (N, K), oldest first.

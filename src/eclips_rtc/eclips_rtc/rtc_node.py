@@ -184,7 +184,10 @@ class RtcNode(LoopNode):
             message = f"{what} refused: {update.refused}; the controllers in use stay"
             self.get_logger().warning(message)
         else:
-            self.rtc.swap_controllers(update.bank, self.telemetry.pol_m(), self.telemetry.plant)
+            # Only the span the new loop takes to forget its start from rest: filtering the
+            # whole window (10 s) in the frame's callback costs milliseconds, frames at 1 kHz.
+            span = update.bank.settling_frames(self.telemetry.loop)
+            self.rtc.swap_controllers(update.bank, self.telemetry.pol_m(span), self.telemetry.plant)
             self.controller_updates += 1
             message = f"{what} swapped in at WFS frame {frame_index}"
             self.get_logger().info(message)
