@@ -197,51 +197,48 @@ def _reference_frames(rtc):
     return frame
 
 
-def test_a_frame_too_old_to_correct_is_skipped_and_the_next_fresh_one_answered(small_run, ros_context):
+@pytest.fixture
+def realtime_rtc(small_run, ros_context):
+    """An RTC node in real time, running, in this process: (node, the commands it sent, a frame maker)."""
     from eclips_rtc.rtc_node import RtcNode
     rtc = RtcNode(context=ros_context, parameter_overrides=node_parameters(
         str(small_run), "rtc", {"timing": "realtime", "max_frame_age_frames": 3.0}))
     sent = []
     rtc.cmd_pub.publish = sent.append
     rtc.state = "running"
-    frame = _reference_frames(rtc)
     try:
-        rtc.on_image(frame(0, age_frames=0.2))
-        rtc.on_image(frame(1, age_frames=3.5))
-        assert [c["answers_frame_index"] for c in sent] == [0]
-        assert rtc.frames_late == 1 and "skipped" in rtc.last_message
-        rtc.on_image(frame(2, age_frames=0.2))
-        assert [c["answers_frame_index"] for c in sent] == [0, 2]
-        assert (rtc.frames_lost, rtc.frames_rejected) == (0, 0)
+        yield rtc, sent, _reference_frames(rtc)
     finally:
         rtc.destroy_node()
 
 
-def test_a_new_rtc_whose_stream_stops_before_its_first_command_sends_no_safe_state(small_run, ros_context):
+def test_a_frame_too_old_to_correct_is_skipped_and_the_next_fresh_one_answered(realtime_rtc):
+    rtc, sent, frame = realtime_rtc
+    rtc.on_image(frame(0, age_frames=0.2))
+    rtc.on_image(frame(1, age_frames=3.5))
+    assert [c["answers_frame_index"] for c in sent] == [0]
+    assert rtc.frames_late == 1 and "skipped" in rtc.last_message
+    rtc.on_image(frame(2, age_frames=0.2))
+    assert [c["answers_frame_index"] for c in sent] == [0, 2]
+    assert (rtc.frames_lost, rtc.frames_rejected) == (0, 0)
+
+
+def test_a_new_rtc_whose_stream_stops_before_its_first_command_sends_no_safe_state(small_run, realtime_rtc):
     """Nothing to hold yet: a flat "hold" would undo the shape an earlier RTC left on the DM."""
-    from eclips_rtc.rtc_node import RtcNode
-    rtc = RtcNode(context=ros_context, parameter_overrides=node_parameters(
-        str(small_run), "rtc", {"timing": "realtime", "max_frame_age_frames": 3.0}))
-    sent = []
-    rtc.cmd_pub.publish = sent.append
-    rtc.state = "running"
-    frame = _reference_frames(rtc)
-    try:
-        rtc.on_image(frame(0, age_frames=5.0))   # skipped: arms the watchdog, sends nothing
-        # The real-time thread wakes 3 frames later and finds the stream stopped.
-        assert wait_for(lambda: "before this RTC's first command" in rtc.last_message, 2.0), rtc.last_message
-        time.sleep(5 * PERIOD_S)
-        assert sent == [] and rtc.state == "running"
-        fresh = frame(1, age_frames=0.2)
-        rtc.on_image(fresh)
-        assert [(c["answers_frame_index"], c["safe_state"]) for c in sent] == [(1, False)]
-        assert "clean state" in rtc.last_message
-        # From the clean state: one integrator step from zero.
-        estimate_m = sent[0]["estimate_m"][:rtc.rtc.num_modes]
-        np.testing.assert_allclose(sent[0]["values_m"], _integrator_gains(small_run) * estimate_m, rtol=1e-9,
-                                   atol=1e-20)
-    finally:
-        rtc.destroy_node()
+    rtc, sent, frame = realtime_rtc
+    rtc.on_image(frame(0, age_frames=5.0))   # skipped: arms the watchdog, sends nothing
+    # The real-time thread wakes 3 frames later and finds the stream stopped.
+    assert wait_for(lambda: "before this RTC's first command" in rtc.last_message, 2.0), rtc.last_message
+    time.sleep(5 * PERIOD_S)
+    assert sent == [] and rtc.state == "running"
+    fresh = frame(1, age_frames=0.2)
+    rtc.on_image(fresh)
+    assert [(c["answers_frame_index"], c["safe_state"]) for c in sent] == [(1, False)]
+    assert "clean state" in rtc.last_message
+    # From the clean state: one integrator step from zero.
+    estimate_m = sent[0]["estimate_m"][:rtc.rtc.num_modes]
+    np.testing.assert_allclose(sent[0]["values_m"], _integrator_gains(small_run) * estimate_m, rtol=1e-9,
+                               atol=1e-20)
 
 
 @dataclasses.dataclass

@@ -145,17 +145,6 @@ def test_lqg_replaces_a_fixed_controller_only_where_clearly_better():
         learn_controller(config, pol, loop, fixed=(fixed.a[:1], fixed.b[:1]))
 
 
-def _closed_loop(bank: ArmaBank, pol_m: np.ndarray, plant: np.ndarray, telemetry=None) -> np.ndarray:
-    """Commands (N, K) of ``bank`` in the sampled loop on ``pol_m`` (N, K), from rest."""
-    commands = np.zeros_like(pol_m)
-    for k in range(pol_m.shape[0]):
-        m = pol_m[k] - sum(plant[j] * commands[k - j] for j in range(1, plant.size) if k >= j)
-        commands[k] = bank.update(m)
-        if telemetry is not None:
-            telemetry.add(m, commands[k])
-    return commands
-
-
 def test_swap_continues_from_the_past_the_new_recursion_would_have_made():
     """A bank swapped in on the loop's POL gives the commands it would have given had it run the loop
     all along; loading the measured past (another controller's) instead does not, for a recursion
@@ -165,15 +154,17 @@ def test_swap_continues_from_the_past_the_new_recursion_would_have_made():
     rng = np.random.default_rng(3)
     a, b = rng.normal(0, 0.1, (2, 3)), np.array([[0.5, 0.2, 0.1], [0.4, 0.1, 0.0]])
     pol = rng.normal(size=(40, 2))
-    own_all_along = _closed_loop(ArmaBank(a, b, loop), pol, plant)
+    own = PolTelemetry(loop, 2, 50)
+    run_loop(ArmaBank(a, b, loop), loop, pol, noise_rms_m=0.0, telemetry=own)
+    own_all_along = own.commands_m()
     telemetry = PolTelemetry(loop, 2, 50)
-    outgoing = ArmaBank([[0.3], [0.3]], [[1.0], [1.0]])
-    commands = _closed_loop(outgoing, pol[:30], plant, telemetry)
+    run_loop(ArmaBank([[0.3], [0.3]], [[1.0], [1.0]]), loop, pol[:30], noise_rms_m=0.0, telemetry=telemetry)
+    commands = telemetry.commands_m()
     np.testing.assert_allclose(telemetry.pol_m(), pol[:30], rtol=1e-12, atol=1e-15)
     swapped = ArmaBank(a, b)
     swapped.load_pol_history(telemetry.pol_m(), plant)
     # With the same measurement, the swapped bank's next command is the one of its own run.
-    m_own = pol[30] - sum(plant[j] * own_all_along[30 - j] for j in range(1, plant.size))
+    m_own = own.measurements_m()[30]
     np.testing.assert_allclose(swapped.update(m_own), own_all_along[30], rtol=1e-10)
     measured = ArmaBank(a, b)
     measured.load_history(telemetry.measurements_m(), commands)
