@@ -80,7 +80,8 @@ class Loop:
         calibration = calibrate_basis(self.basis, pixels_across)
         self.controllers = ControllerSet.integrators([0.3] * num_modes, calibration.basis_id,
                                                      rate_hz, DELAY_FRAMES)
-        self.rtc = ModalRtc(calibration, self.controllers.bank(LoopModel(rate_hz, DELAY_FRAMES)))
+        loop = LoopModel(rate_hz, DELAY_FRAMES)
+        self.rtc = ModalRtc(calibration, self.controllers.bank(loop), loop)
 
 
 class Baseline:

@@ -7,7 +7,7 @@ from eclips_rtc.controllers import ArmaBank, IntegratorBank
 from eclips_rtc.transfer import (LoopModel, LoopResponse, closed_loop_poles, controller_tf,
                                  delay_tf, integrator_loop_power, integrator_tf, is_stable,
                                  loop_tfs, max_integrator_gain, max_integrator_gain_discrete,
-                                 max_integrator_gain_nyquist, nyquist_crossover_hz,
+                                 max_integrator_gain_nyquist, measurement_noise_gain, nyquist_crossover_hz,
                                  open_loop_tf, wfs_tf, zoh_tf)
 
 RATE_HZ = 100.0
@@ -120,6 +120,37 @@ def test_zero_delay_integrator_limit_is_two():
     # Without pure delay the sampled loop is M_k = c_{k-1}: pole 1 - g, stable for g < 2.
     assert max_integrator_gain_discrete(LoopModel(RATE_HZ, delay_frames=0.0)) == \
         pytest.approx(2.0, rel=1e-9)
+
+
+def _measured_impulse_response(loop: LoopModel, a, b, frames: int) -> np.ndarray:
+    """The measurement the sampled loop makes after one unit of measurement noise at frame 0,
+    from the time-domain recursion and the plant (no polynomial algebra)."""
+    plant, bank = loop.discrete_plant(), ArmaBank(np.atleast_2d(a), np.atleast_2d(b))
+    commands, measured = np.zeros(frames), np.zeros(frames)
+    for k in range(frames):
+        measured[k] = (k == 0) - sum(plant[j] * commands[k - j] for j in range(1, plant.size) if k >= j)
+        commands[k] = bank.update(measured[k:k + 1])[0]
+    return measured
+
+
+@pytest.mark.parametrize("rate_hz,delay_frames,a,b", [(100.0, 1.5, [0.4], [1.0]), (1000.0, 1.5, [0.7], [1.0]),
+                                                      (100.0, 1.0, [0.6, -0.3, 0.1], [0.5, 0.2]),
+                                                      (1000.0, 2.3, [0.2, 0.05], [1.2, -0.25])])
+def test_measurement_noise_gain_is_the_energy_of_the_loop_s_response_to_one_noise_sample(rate_hz, delay_frames, a, b):
+    loop = LoopModel(rate_hz, delay_frames)
+    response = _measured_impulse_response(loop, a, b, 5000)
+    assert abs(response[-100:]).max() < 1e-12       # settled: the sum below is the whole energy
+    assert measurement_noise_gain(loop, a, b) == pytest.approx(np.sum(response ** 2), rel=1e-9)
+
+
+def test_measurement_noise_gain_closed_forms_and_an_unstable_loop():
+    # No delay, an integrator: M_k = (1 - g) M_{k-1} + n_k - n_{k-1}, variance 2 / (2 - g).
+    loop = LoopModel(RATE_HZ, delay_frames=0.0)
+    for g in (0.1, 0.5, 1.5):
+        assert measurement_noise_gain(loop, [g], [1.0]) == pytest.approx(2.0 / (2.0 - g), rel=1e-9)
+    assert measurement_noise_gain(loop, [0.0], [1.0]) == 1.0        # open: the noise as it is
+    with pytest.raises(ValueError, match="not stable"):
+        measurement_noise_gain(LoopModel(RATE_HZ, 1.5), [1.5], [1.0])
 
 
 def _fit_gain_phase(signal, omega):

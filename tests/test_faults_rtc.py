@@ -5,6 +5,7 @@ The loop tests run the four nodes as processes (supervisor), in real time at 100
 64 px pupil and a 32 px WFS, inject the fault (SIGKILL, a negated reconstructor) and
 observe the loop with a probe node on its domain (``docs/faults.md``).
 """
+import contextlib
 import dataclasses
 import math
 import os
@@ -124,6 +125,32 @@ def test_divergence_is_the_windowed_rms_passing_the_threshold():
     assert rms_m[first] > 1e-9   # the windowed rms lags the last frame's
 
 
+def test_divergence_is_judged_against_the_noise_the_loop_should_measure():
+    window, rng = DIVERGENCE_WINDOW_FRAMES, np.random.default_rng(3)
+    # 2 nm rms of white noise on one mode, twice the absolute threshold: the noise floor is 3 x 2 nm.
+    noise_var_m2 = np.array([4e-18])
+    detector = DivergenceDetector(threshold_m=1e-9, noise_factor=3.0)
+    noise_m = rng.normal(0.0, 2e-9, size=(20000, 1))
+    assert all(detector.update(n, noise_var_m2) is None for n in noise_m)
+    assert detector.noise_rms_m == pytest.approx(2e-9) and detector.threshold_used_m == pytest.approx(6e-9)
+    # Without the noise floor the same frames open the loop at once.
+    plain = DivergenceDetector(threshold_m=1e-9, noise_factor=0.0)
+    assert [plain.update(n, noise_var_m2) for n in noise_m[:window]][-1] is not None
+    # A loop growing 5 % a frame from the noise still opens, once its windowed rms passes 6 nm.
+    detector.reset()
+    rms_m = 2e-9 * 1.05 ** np.arange(100)
+    results = [detector.update(np.array([r]), noise_var_m2) for r in rms_m]
+    windowed = [math.sqrt(np.mean(rms_m[max(0, k - window + 1):k + 1] ** 2)) for k in range(100)]
+    first = next(k for k in range(window - 1, 100) if windowed[k] > 6e-9)
+    assert all(r is None for r in results[:first]) and results[first] == pytest.approx(windowed[first])
+    # A bright star: the noise is far below the threshold, which alone decides.
+    bright = DivergenceDetector(threshold_m=1e-9, noise_factor=3.0)
+    frames = [bright.update(np.array([1.1e-9]), np.array([1e-22])) for _ in range(window)]
+    assert frames[-1] == pytest.approx(1.1e-9) and bright.threshold_used_m == 1e-9
+    with pytest.raises(ValueError, match="noise_factor"):
+        DivergenceDetector(1e-9, noise_factor=-1.0)
+
+
 def test_integrator_restarted_from_a_held_command_integrates_from_it():
     gains = np.array([0.3, 0.5, 0.0])
     bank = ArmaBank(gains[:, None], np.array([[1.0], [1.0], [0.0]]))
@@ -186,23 +213,24 @@ def test_bleed_factor_outside_the_open_interval_is_refused_by_name(small_run, ro
 
 
 def _reference_frames(rtc):
-    """Maker of WFS frames of the reference image, ``age_frames`` old, as ``rtc`` takes them
-    (decoded from the bytes the WFS publishes)."""
+    """Maker of WFS frames, ``age_frames`` old, as ``rtc`` takes them (decoded from the bytes the
+    WFS publishes): of the reference image, or of ``image_e``."""
     codec = WireCodec(WfsFrame)
 
-    def frame(index: int, age_frames: float) -> dict:
+    def frame(index: int, age_frames: float, image_e=None) -> dict:
         end_s = time.time() - age_frames * PERIOD_S
+        image_e = rtc.rtc.calibration.reference_image if image_e is None else image_e
         return codec.decode(codec.encode({"frame_index": index, "exposure_start_s": end_s - PERIOD_S,
-                                          "exposure_s": PERIOD_S, "image_e": rtc.rtc.calibration.reference_image}))
+                                          "exposure_s": PERIOD_S, "image_e": image_e}))
     return frame
 
 
-@pytest.fixture
-def realtime_rtc(small_run, ros_context):
+@contextlib.contextmanager
+def _running_rtc(small_run, ros_context, **overrides):
     """An RTC node in real time, running, in this process: (node, the commands it sent, a frame maker)."""
     from eclips_rtc.rtc_node import RtcNode
     rtc = RtcNode(context=ros_context, parameter_overrides=node_parameters(
-        str(small_run), "rtc", {"timing": "realtime", "max_frame_age_frames": 3.0}))
+        str(small_run), "rtc", {"timing": "realtime", "max_frame_age_frames": 3.0, **overrides}))
     sent = []
     rtc.cmd_pub.publish = sent.append
     rtc.state = "running"
@@ -210,6 +238,44 @@ def realtime_rtc(small_run, ros_context):
         yield rtc, sent, _reference_frames(rtc)
     finally:
         rtc.destroy_node()
+
+
+@pytest.fixture
+def realtime_rtc(small_run, ros_context):
+    with _running_rtc(small_run, ros_context) as running:
+        yield running
+
+
+@pytest.mark.parametrize("noise_factor", [3.0, 0.0])
+def test_a_faint_star_s_noise_opens_the_loop_only_without_the_noise_floor(small_run, ros_context, noise_factor):
+    with _running_rtc(small_run, ros_context, divergence_noise_factor=noise_factor,
+                      divergence_grace_frames=0) as (rtc, sent, frame):
+        calibration, controlled = rtc.rtc.calibration, rtc.rtc.controlled
+        # Photon noise of 2.5 nm rms over the controlled modes (one photon per lit pixel gives the
+        # weights' sum); the detector's read noise of 1 e- on top, as the WFS draws it.
+        photon_var_m2 = calibration.noise_variance_m2(calibration.reference_image, 0.0)[:controlled.size][controlled]
+        photons = photon_var_m2.sum() / 2.5e-9 ** 2
+        rng = np.random.default_rng(5)
+        for k in range(300):
+            image_e = rng.poisson(photons * calibration.reference_image) + rng.normal(
+                0.0, 1.0, calibration.reference_image.shape)
+            rtc.on_image(frame(k, 0.2, image_e))
+        measured_m = np.array([c["estimate_m"][:controlled.size][controlled] for c in sent])
+        measured_rms_m = np.sqrt(np.mean(np.sum(measured_m ** 2, axis=1)))
+        assert measured_rms_m > 2e-9   # far past divergence_threshold_m
+        if noise_factor:
+            assert rtc.state == "running" and len(sent) == 300 and not any(c["safe_state"] for c in sent)
+            # No DM here: the commands go nowhere, so the measurement is the noise alone, without the echo
+            # through the loop that the detector adds to it.
+            noise_rms_m = np.sqrt(calibration.noise_variance_m2(photons * calibration.reference_image, 1.0)
+                                  [:controlled.size][controlled].sum())
+            print(f"measured {measured_rms_m * 1e12:.0f} pm rms, noise {noise_rms_m * 1e12:.0f} pm, expected with "
+                  f"the loop's echo {rtc.divergence.noise_rms_m * 1e12:.0f} pm")
+            assert measured_rms_m == pytest.approx(noise_rms_m, rel=0.05)
+            assert rtc.divergence.noise_rms_m > noise_rms_m
+        else:
+            assert rtc.state == "open_loop" and "loop opened at frame 9" in rtc.last_message, rtc.last_message
+            print(rtc.last_message)
 
 
 def test_a_frame_too_old_to_correct_is_skipped_and_the_next_fresh_one_answered(realtime_rtc):

@@ -145,6 +145,12 @@ def _params(tmp_path, sections):
      "did you mean 'deployment'?"),
     ({"wfs": {"ros__parameters": {"integrator_gain": 0.2}}},
      "'wfs' parameter 'integrator_gain' is not a parameter of 'wfs'"),
+    # The WFS would draw 3 e- of read noise while the RTC expects the default 1 e-.
+    ({"wfs": {"ros__parameters": {"read_noise_e": 3.0}}},
+     "parameter 'read_noise_e' must be the same for every node that reads it (set it in '/**'), but they would "
+     "read: rtc 1.0, wfs 3.0"),
+    ({"/**": {"ros__parameters": {"rate_hz": 100.0}}, "dm": {"ros__parameters": {"rate_hz": 1000.0}}},
+     "parameter 'rate_hz' must be the same for every node that reads it"),
 ])
 def test_unknown_sections_and_parameters_are_refused_before_any_node_starts(tmp_path, sections, expected,
                                                                              fake_nodes, capfd):

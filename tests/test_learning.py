@@ -190,13 +190,12 @@ def test_modal_rtc_swap_updates_the_controlled_modes():
     class Calibration:
         num_modes = 2
 
-    rtc = ModalRtc(Calibration(), IntegratorBank([0.3, 0.0]))
+    rtc = ModalRtc(Calibration(), IntegratorBank([0.3, 0.0]), LoopModel(100.0, 1.5))
     assert rtc.controlled.tolist() == [True, False]
-    plant = LoopModel(100.0, 1.5).discrete_plant()
-    rtc.swap_controllers(IntegratorBank([0.2, 0.1]), np.zeros((4, 2)), plant)
+    rtc.swap_controllers(IntegratorBank([0.2, 0.1]), np.zeros((4, 2)))
     assert rtc.controlled.tolist() == [True, True]
     with pytest.raises(ValueError, match="to replace 2"):
-        rtc.swap_controllers(IntegratorBank([0.2]), np.zeros((4, 1)), plant)
+        rtc.swap_controllers(IntegratorBank([0.2]), np.zeros((4, 1)))
 
 
 def unstable_fit(config, pol_m, loop, fit_index, fixed):

@@ -102,6 +102,14 @@ def test_modal_noise_covariance_matches_monte_carlo(cal64):
     # failure of any of 20 modes ~0.1 %), and the mean of 20 ratios to 2 % (2.4 sigma).
     np.testing.assert_allclose(var_mc, var_model, rtol=0.15)
     assert abs(np.mean(var_mc / var_model) - 1) < 0.02
+    # The reconstructor's own variance at each frame's flux, as the RTC takes it from every image.
+    var_rtc = np.mean([cal.noise_variance_m2(f, det.read_noise_e) for f in frames[:100]], axis=0)
+    np.testing.assert_allclose(var_mc, var_rtc, rtol=0.15)
+    assert abs(np.mean(var_mc / var_rtc) - 1) < 0.02
+    with pytest.raises(ValueError, match="no flux"):
+        cal.noise_variance_m2(np.zeros_like(ref_e), 1.0)
+    with pytest.raises(ValueError, match="read_noise_e"):
+        cal.noise_variance_m2(ref_e, -1.0)
 
 
 def test_calibration_roundtrip_and_plots(cal64, tmp_path):

@@ -31,6 +31,7 @@ eclips_loop:
     num_modes: 10              # controlled modes (first PCA modes of the series)
     basis_file: ""             # control basis (PcaBasis npz stored with the bag)
     num_actuators_across: 64   # DM actuators across the pupil (the DM and the WFS's model of it)
+    read_noise_e: 1.0          # WFS detector read noise [e- rms]: the WFS draws it, the RTC expects it
     # Full frames (OPD, WFS image, DM surface) published on the /record topics, one in N
     # (0 = none); `recorded` makes every node wait for the recorder before frame 0.
     record_decimation: 10
@@ -51,7 +52,6 @@ telescope:
 wfs:
   ros__parameters:
     magnitude_v: 0.0
-    read_noise_e: 1.0
     dot_diameter_lod: 1.06
     seed: 1
 rtc:
@@ -70,10 +70,12 @@ rtc:
     safe_state: hold           # hold: repeat the last command; bleed: scale it by bleed_factor_per_frame each frame
     bleed_factor_per_frame: 0.99
     # Opens the loop when the rms of the reconstructed residual of the controlled
-    # modes, over 10 frames, passes this [m]; it includes the WFS noise, ~0.6 nm a
-    # frame on 10 modes at M_V = 11 and 100 Hz: raise it for faint stars with gains
-    # not optimised for them.
+    # modes, over 10 frames, passes this [m] and divergence_noise_factor times the
+    # rms the WFS noise alone gives it (photon and read noise of the image's flux
+    # through the reconstructor, echoed by each mode's closed loop): the noise, ~1.2
+    # nm a frame on 10 modes at M_V = 10 and 1 kHz, does not open the loop.
     divergence_threshold_m: 1.0e-9
+    divergence_noise_factor: 3.0
     # Frames after the loop closes (start, resume after an outage) that the divergence
     # detector does not judge: the start-up transient, and late first commands.
     divergence_grace_frames: 100

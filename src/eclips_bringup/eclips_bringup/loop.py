@@ -34,7 +34,7 @@ from pathlib import Path
 from eclips_common.isolation import (DDS_TRANSPORTS, DomainInUse, allocate_domain_id, environment_set,
                                      isolated_environment, lock_domain_id, transport_environment)
 from eclips_common.param_file import ParameterFile, read_parameter_file
-from eclips_common.params import TIMING, Param, did_you_mean
+from eclips_common.params import AGREED_PARAMETERS, TIMING, Param, did_you_mean
 from eclips_common.realtime import REALTIME_PRIORITY
 
 from .hosts import HOST_BACKENDS, parse_hosts, placed, process_hosts
@@ -99,8 +99,22 @@ def check_names(params: ParameterFile, params_file: str) -> None:
                 owner = "any node" if section == SHARED_SECTION else f"'{section}'"
                 problems.append(f"'{section}' parameter '{name}' is not a parameter of {owner}"
                                 f"{did_you_mean(str(name), known[section])}")
+    problems += _disagreements(params)
     if problems:
         raise ValueError(f"parameter file {params_file}: " + "; ".join(problems))
+
+
+def _disagreements(params: ParameterFile) -> list[str]:
+    """Each parameter of ``AGREED_PARAMETERS`` that two nodes of the loop would read differently."""
+    problems = []
+    for name in AGREED_PARAMETERS:
+        values = {node: params.of(node).get(name, declared[name].default)
+                  for node, declared in declared_params().items() if name in declared}
+        if len(set(map(repr, values.values()))) > 1:
+            readings = ", ".join(f"{node} {value!r}" for node, value in values.items())
+            problems.append(f"parameter '{name}' must be the same for every node that reads it (set it in "
+                            f"'{SHARED_SECTION}'), but they would read: {readings}")
+    return problems
 
 
 def deployment_of(params_file: str) -> tuple:

@@ -176,3 +176,9 @@ RECORD_DECIMATION = Param("record_decimation", 10, "full frames (OPD, WFS image,
                           "recorder on their /record topics: one in N; 0 = none", min_value=0, max_value=1_000_000)
 RECORDED = Param("recorded", False, "a recorder records this run: every publisher it reads waits for it before "
                  "frame 0 (nothing before the record starts)")
+READ_NOISE_E = Param("read_noise_e", table1.READ_NOISE_E, "WFS detector read noise [e- rms] (the WFS draws it, "
+                     "the RTC expects it in its measurements)", min_value=0.0, max_value=100.0)
+#: What the nodes that declare them must read alike: the loop's frame, pupil and modes, and the
+#: detector noise the WFS draws and the RTC expects (``eclips_bringup.loop.check_names``).
+AGREED_PARAMETERS = tuple(p.name for p in (RATE_HZ, TIMING, DELAY_FRAMES, GRID_SIZE_PX, PIXELS_ACROSS, NUM_MODES,
+                                            BASIS_FILE, NUM_ACTUATORS_ACROSS, READ_NOISE_E))

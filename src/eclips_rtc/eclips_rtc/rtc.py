@@ -15,7 +15,7 @@ import numpy as np
 from eclips_wfs.calibration import Calibration
 
 from .controllers import ArmaBank
-from .transfer import LoopModel
+from .transfer import LoopModel, measurement_noise_gain
 
 CONTROLLER_KINDS = ("integrator", "predictive")
 
@@ -100,13 +100,16 @@ class ModalRtc:
         estimated (a fuller least-squares fit estimates each mode better).
     controllers : ArmaBank
         One controller per controlled mode, K <= calibration.num_modes.
+    loop : LoopModel
+        Rate and delay the controllers run at (their closed loops echo the WFS noise).
     """
 
-    def __init__(self, calibration: Calibration, controllers: ArmaBank):
+    def __init__(self, calibration: Calibration, controllers: ArmaBank, loop: LoopModel):
         if controllers.num_modes > calibration.num_modes:
             raise ValueError(f"{controllers.num_modes} controllers for a calibration of "
                              f"{calibration.num_modes} modes")
         self.calibration = calibration
+        self.loop = loop
         self._set_controllers(controllers)
 
     def _set_controllers(self, controllers: ArmaBank) -> None:
@@ -114,6 +117,8 @@ class ModalRtc:
         # Read every frame (divergence detector): computed here, once per set of controllers.
         self._controlled = np.any(controllers.a != 0, axis=1)
         self._controlled.flags.writeable = False
+        self._noise_gain = np.array([measurement_noise_gain(self.loop, controllers.a[m], controllers.b[m])
+                                     for m in range(controllers.num_modes)])
 
     @property
     def num_modes(self) -> int:
@@ -139,6 +144,15 @@ class ModalRtc:
             raise ValueError(f"estimate has non-finite values at modes {bad.tolist()}")
         return estimate_m
 
+    def measured_noise_var_m2(self, image_e: np.ndarray, read_noise_e: float) -> np.ndarray:
+        """Variance (K,) [m^2] the WFS noise of ``image_e``'s flux puts in each mode's measured residual.
+
+        The estimate's photon and read noise (``Calibration.noise_variance_m2``) times
+        each mode's closed-loop echo of it (``transfer.measurement_noise_gain``): what a
+        stable loop measures from noise alone.
+        """
+        return self.calibration.noise_variance_m2(image_e, read_noise_e)[:self.num_modes] * self._noise_gain
+
     def control(self, estimate_m: np.ndarray) -> np.ndarray:
         """Command (K,) [m rms] from the estimate of one frame (controller state advances)."""
         return self.controllers.update(estimate_m[:self.num_modes])
@@ -146,13 +160,13 @@ class ModalRtc:
     def reset(self) -> None:
         self.controllers.reset()
 
-    def swap_controllers(self, controllers: ArmaBank, pol_m, plant: np.ndarray) -> None:
+    def swap_controllers(self, controllers: ArmaBank, pol_m) -> None:
         """Replace the controllers between two frames, continuing from the past they would have made
         on the loop's pseudo-open-loop ``pol_m`` (N, K), oldest first (``ArmaBank.load_pol_history``).
         """
         if controllers.num_modes != self.num_modes:
             raise ValueError(f"{controllers.num_modes} controllers to replace {self.num_modes}")
-        controllers.load_pol_history(pol_m, plant)
+        controllers.load_pol_history(pol_m, self.loop.discrete_plant())
         self._set_controllers(controllers)
 
     def restart_from(self, command_m: np.ndarray) -> None:

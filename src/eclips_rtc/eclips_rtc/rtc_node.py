@@ -43,8 +43,8 @@ import numpy as np
 
 from eclips_common.msgconv import from_float64_field
 from eclips_common.node import LoopNode, run_node
-from eclips_common.params import (DELAY_FRAMES, NUM_MODES, PIXELS_ACROSS, RATE_HZ, RECORDED, TIMING, Param,
-                                  ParameterError, declare_parameters, load_file)
+from eclips_common.params import (DELAY_FRAMES, NUM_MODES, PIXELS_ACROSS, RATE_HZ, READ_NOISE_E, RECORDED, TIMING,
+                                  Param, ParameterError, declare_parameters, load_file)
 from eclips_common.qos import (LOOP_QOS, STATUS_QOS, TOPIC_COMMAND, TOPIC_STATUS, TOPIC_WFS_IMAGE,
                                VECTOR_QOS)
 from eclips_common.watchdog import StreamWatchdog
@@ -55,8 +55,8 @@ from eclips_wfs.calibration import Calibration
 from .learning import LEARNED_KINDS, LearningConfig
 from .online import OnlineLearner
 from .rtc import ControllerSet, ModalRtc
-from .safety import (DIVERGENCE_WINDOW_FRAMES, OPEN_LOOP, RUNNING, SAFE_STATES, SKIPPING, DivergenceDetector,
-                     SafeCommand)
+from .safety import (DIVERGENCE_NOISE_FACTOR, DIVERGENCE_WINDOW_FRAMES, OPEN_LOOP, RUNNING, SAFE_STATES, SKIPPING,
+                     DivergenceDetector, SafeCommand)
 from .telemetry import PolTelemetry
 from .transfer import LoopModel
 
@@ -83,6 +83,11 @@ PARAMS = [
           "0 = use every frame", min_value=0.0, max_value=1000.0),
     Param("divergence_threshold_m", 1e-9, f"rms of the reconstructed residual of the controlled modes, over "
           f"{DIVERGENCE_WINDOW_FRAMES} frames, that opens the loop [m]", min_value=1e-15, max_value=1.0),
+    Param("divergence_noise_factor", DIVERGENCE_NOISE_FACTOR, "the loop opens only where the residual also "
+          "passes this many times the rms the WFS noise alone gives the measured residual of the controlled modes "
+          "(the image's photon and read noise through the reconstructor and each mode's closed loop); 0 = "
+          "divergence_threshold_m alone", min_value=0.0, max_value=1e3),
+    READ_NOISE_E,
     Param("divergence_grace_frames", 100, "frames after the loop closes (start, resume) that the divergence "
           "detector does not judge: the start-up transient", min_value=0, max_value=1_000_000),
     Param("controller", FIXED, "fixed: controller_file, or integrator_gain on every mode; learned_predictor, "
@@ -151,7 +156,8 @@ class RtcNode(LoopNode):
             safe_command = SafeCommand(p["safe_state"], p["bleed_factor_per_frame"])
         except ValueError as exc:
             raise ParameterError(name, "bleed_factor_per_frame", f"refused: {exc}") from exc
-        return safe_command, DivergenceDetector(p["divergence_threshold_m"], grace_frames=p["divergence_grace_frames"])
+        return safe_command, DivergenceDetector(p["divergence_threshold_m"], grace_frames=p["divergence_grace_frames"],
+                                                noise_factor=p["divergence_noise_factor"])
 
     def _build_learning(self) -> tuple[PolTelemetry, OnlineLearner | None]:
         p, name = self.p, self.get_name()
@@ -187,7 +193,7 @@ class RtcNode(LoopNode):
             # Only the span the new loop takes to forget its start from rest: filtering the
             # whole window (10 s) in the frame's callback costs milliseconds, frames at 1 kHz.
             span = update.bank.settling_frames(self.telemetry.loop)
-            self.rtc.swap_controllers(update.bank, self.telemetry.pol_m(span), self.telemetry.plant)
+            self.rtc.swap_controllers(update.bank, self.telemetry.pol_m(span))
             self.controller_updates += 1
             message = f"{what} swapped in at WFS frame {frame_index}"
             self.get_logger().info(message)
@@ -224,7 +230,7 @@ class RtcNode(LoopNode):
         except ValueError as exc:
             source = "controller_file" if p["controller_file"] else "integrator_gain"
             raise ParameterError(name, source, f"refused: {exc}") from exc
-        return ModalRtc(calibration, bank)
+        return ModalRtc(calibration, bank, loop)
 
     def on_image(self, frame: dict) -> None:
         started = time.perf_counter()
@@ -284,7 +290,9 @@ class RtcNode(LoopNode):
             truth["pseudo_open_loop_m"] = self.telemetry.add(measured_m, flat_m)
             self.publish_command(flat_m, exposure_end_s, stamp, safe_state=True, record=truth)
         else:
-            rms_m = self.divergence.update(measured_m[self.rtc.controlled])
+            controlled = self.rtc.controlled
+            rms_m = self.divergence.update(measured_m[controlled], self.rtc.measured_noise_var_m2(
+                image_e, self.p["read_noise_e"])[controlled])
             if rms_m is not None:
                 self._open_loop(k, rms_m, exposure_end_s, stamp, truth)
             else:
@@ -458,10 +466,12 @@ class RtcNode(LoopNode):
             self.publish_command(flat_m, exposure_end_s, stamp, safe_state=True, record=record)
         else:
             self.publish_safe_command(flat_m, record)
+        detector = self.divergence
         self.set_state(OPEN_LOOP, f"loop opened at frame {frame_index}: residual {rms_m * 1e12:.1f} pm rms over "
-                                   f"{self.divergence.window_frames} frames passed divergence_threshold_m "
-                                   f"({self.divergence.threshold_m * 1e12:.1f} pm); DM commanded flat; restart "
-                                   f"the RTC to close it", "error")
+                                   f"{detector.window_frames} frames passed divergence_threshold_m "
+                                   f"({detector.threshold_m * 1e12:.1f} pm) and divergence_noise_factor "
+                                   f"{detector.noise_factor:g} x the {detector.noise_rms_m * 1e12:.1f} pm the WFS "
+                                   f"noise alone gives; DM commanded flat; restart the RTC to close it", "error")
 
 
 def main(args=None):

@@ -8,7 +8,8 @@ vectors [m rms] and acts on what they return (``docs/faults.md``).
 - :class:`SafeCommand` is the command the RTC repeats every frame meanwhile: the
   last command held, or bled geometrically towards flat.
 - :class:`DivergenceDetector` says when the residual, averaged over a short
-  window, has grown past a threshold: the loop has become unstable at run time.
+  window, has grown past a threshold and well past what the WFS noise alone
+  gives: the loop has become unstable at run time.
 """
 from __future__ import annotations
 
@@ -31,6 +32,12 @@ SAFE_STATES = {"hold": SAFE_HOLD, "bleed": SAFE_BLEED}
 #: 10 modes scatters by 14 %), short enough that a loop growing by 5 % a frame is
 #: caught a few frames after it crosses the threshold.
 DIVERGENCE_WINDOW_FRAMES = 10
+#: How far (in rms) the windowed residual must pass the rms the WFS noise alone gives a
+#: stable loop before it counts as divergence. With the noise's echo through the loop
+#: in the expectation, the mean square of pure noise over 10 frames of one mode passes
+#: 3^2 its mean with a probability of ~1e-14 (chi-square, 10 degrees of freedom); a
+#: loop growing 5 % a frame takes 23 frames to go from the noise to 3x it.
+DIVERGENCE_NOISE_FACTOR = 3.0
 
 
 class SafeCommand:
@@ -76,7 +83,12 @@ class DivergenceDetector:
 
     The rms of a frame is the root sum of squares of its modal residuals (the
     wavefront rms of the modes, which are orthonormal); the windowed rms is the
-    root of the mean square over the last ``window_frames`` frames. Nothing is
+    root of the mean square over the last ``window_frames`` frames. The threshold
+    is ``threshold_m``, or ``noise_factor`` times the rms the WFS noise alone puts
+    in the measured residual of a stable loop (the root of the window's mean
+    expected noise variance, given with each frame), whichever is larger: at a faint
+    star the measurement noise passes any fixed threshold of a bright one, and an
+    unstable loop still grows past both. Nothing is
     decided before the window is full, nor during the first ``grace_frames``
     frames after the loop closes (start or :meth:`reset`): while the loop settles
     from the open-loop residual, and while the first commands of a cold start
@@ -91,34 +103,50 @@ class DivergenceDetector:
         Frames averaged, >= 1.
     grace_frames : int
         Frames after closing the loop that are not judged, >= 0.
+    noise_factor : float
+        Multiple of the noise rms the residual must pass, >= 0 (0: ``threshold_m`` alone).
+
+    Attributes
+    ----------
+    noise_rms_m : float
+        The noise rms of the last full window [m] (0 before, or without noise given).
+    threshold_used_m : float
+        The threshold the last full window was judged against [m].
 
     Raises
     ------
     ValueError
-        For a non-positive threshold, an empty window or a negative grace.
+        For a non-positive threshold, an empty window, a negative grace or noise factor.
     """
 
     def __init__(self, threshold_m: float, window_frames: int = DIVERGENCE_WINDOW_FRAMES,
-                 grace_frames: int = 0):
+                 grace_frames: int = 0, noise_factor: float = DIVERGENCE_NOISE_FACTOR):
         if not threshold_m > 0:
             raise ValueError(f"threshold_m must be > 0, got {threshold_m}")
         if window_frames < 1:
             raise ValueError(f"window_frames must be >= 1, got {window_frames}")
         if grace_frames < 0:
             raise ValueError(f"grace_frames must be >= 0, got {grace_frames}")
+        if not noise_factor >= 0:
+            raise ValueError(f"noise_factor must be >= 0, got {noise_factor}")
         self.threshold_m = threshold_m
         self.window_frames = window_frames
         self.grace_frames = grace_frames
+        self.noise_factor = noise_factor
         self._squares_m2 = deque(maxlen=window_frames)
+        self._noise_m2 = deque(maxlen=window_frames)
         self._frames_since_close = 0
+        self.noise_rms_m = 0.0
+        self.threshold_used_m = threshold_m
 
     def reset(self) -> None:
         """Forget the window and start a new grace (the loop closes again after a gap)."""
         self._squares_m2.clear()
+        self._noise_m2.clear()
         self._frames_since_close = 0
 
-    def update(self, residual_m) -> float | None:
-        """Add one frame's residual (K,) [m rms].
+    def update(self, residual_m, noise_var_m2=None) -> float | None:
+        """Add one frame's residual (K,) [m rms] and the noise variance (K,) [m^2] expected in it.
 
         Returns
         -------
@@ -129,7 +157,10 @@ class DivergenceDetector:
         if self._frames_since_close <= self.grace_frames:
             return None
         self._squares_m2.append(float(np.sum(np.square(residual_m))))
+        self._noise_m2.append(0.0 if noise_var_m2 is None else float(np.sum(noise_var_m2)))
         if len(self._squares_m2) < self.window_frames:
             return None
         rms_m = math.sqrt(sum(self._squares_m2) / self.window_frames)
-        return rms_m if rms_m > self.threshold_m else None
+        self.noise_rms_m = math.sqrt(sum(self._noise_m2) / self.window_frames)
+        self.threshold_used_m = max(self.threshold_m, self.noise_factor * self.noise_rms_m)
+        return rms_m if rms_m > self.threshold_used_m else None

@@ -32,7 +32,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.polynomial import polynomial as npoly
+from scipy.linalg import solve_discrete_lyapunov
 from scipy.optimize import brentq
+from scipy.signal import tf2ss
 
 from eclips_common import table1
 
@@ -260,6 +262,38 @@ def pole_radius(loop: LoopModel, a, b) -> float:
     """Largest closed-loop pole modulus (stable when < 1)."""
     poles = closed_loop_poles(loop, a, b)
     return float(np.max(np.abs(poles))) if poles.size else 0.0
+
+
+def measurement_noise_gain(loop: LoopModel, a, b) -> float:
+    """Variance of the measured residual per unit variance of white measurement noise (sampled loop).
+
+    Measurement noise ``n`` enters the loop's measurement ``M = POL - P C`` and the
+    controller feeds it back: ``M = S n`` with the sensitivity ``S = B / (B + P A)``
+    (ascending powers of ``z^-1``). The gain is the squared H2 norm of ``S``,
+    ``sum_k s_k^2`` over its impulse response, from the discrete Lyapunov equation
+    of a state-space form (exact, no truncated response): 1 for an open loop, above
+    1 for any feedback, and without bound as a pole nears the unit circle.
+
+    Raises
+    ------
+    ValueError
+        For a closed loop that is not stable (the variance is infinite).
+    """
+    num, _ = controller_polynomials(a, b)
+    if not np.any(num):
+        return 1.0
+    if not is_stable(loop, a, b):
+        raise ValueError(f"controller a = {np.ravel(a).tolist()}, b = {np.ravel(b).tolist()}: the closed loop "
+                         f"is not stable, its measurement noise gain is infinite")
+    sensitivity_num = controller_polynomials(a, b)[1]
+    char = characteristic_polynomial(loop, a, b)
+    # Equal lengths: the ascending-in-z^-1 coefficients are then the descending-in-z ones tf2ss takes.
+    sensitivity_num = np.pad(sensitivity_num, (0, char.size - sensitivity_num.size))
+    state, inputs, outputs, direct = tf2ss(sensitivity_num, char)
+    if state.size == 0:
+        return float(direct[0, 0] ** 2)
+    gramian = solve_discrete_lyapunov(state, inputs @ inputs.T)
+    return float((outputs @ gramian @ outputs.T)[0, 0] + direct[0, 0] ** 2)
 
 
 def is_stable(loop: LoopModel, a, b, margin: float = 0.0) -> bool:

@@ -20,6 +20,7 @@ dropped) and optional Tikhonov damping ``s / (s^2 + (tikhonov s_max)^2)``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -78,6 +79,10 @@ class Calibration:
 
     def signal(self, image_e) -> np.ndarray:
         """Flux-normalized signal (Npix,) of an image (N, N) in electrons."""
+        img, total = self._image_and_flux(image_e)
+        return (img * (self.reference_image.sum() / total) - self.reference_image)[self.valid_pixels]
+
+    def _image_and_flux(self, image_e) -> tuple[np.ndarray, float]:
         img = np.asarray(image_e, dtype=float)
         if img.shape != self.reference_image.shape:
             raise ValueError(f"image_e must have shape {self.reference_image.shape}, "
@@ -85,11 +90,37 @@ class Calibration:
         total = img.sum()
         if not total > 0:
             raise ValueError("image_e has no flux")
-        return (img * (self.reference_image.sum() / total) - self.reference_image)[self.valid_pixels]
+        return img, total
 
     def reconstruct(self, image_e) -> np.ndarray:
         """Modal coefficients (K,) [m rms] of the wavefront that gave ``image_e``."""
         return self.reconstructor @ self.signal(image_e)
+
+    @cached_property
+    def _noise_weights(self) -> tuple[np.ndarray, np.ndarray]:
+        squares = np.square(self.reconstructor)
+        return squares @ self.reference_image[self.valid_pixels], squares.sum(axis=1)
+
+    def noise_variance_m2(self, image_e, read_noise_e: float) -> np.ndarray:
+        """Per-frame variance (K,) [m^2] of :meth:`reconstruct` from the photon and read noise of ``image_e``.
+
+        At ``n = sum(I_e) / sum(I_ref)`` photons per fully lit pixel a pixel's variance is
+        ``n I_ref + read_noise_e^2`` [e-^2]; divided by the flux normalisation and taken
+        through this reconstructor R (regularised or not) it gives
+        ``sum_p R_kp^2 (I_ref_p / n + read_noise_e^2 / n^2)``. The normalisation's own
+        common-mode term, of order 1/Npix, is left out. The flux is the image's, so
+        the variance follows the star without being told its magnitude.
+
+        Raises
+        ------
+        ValueError
+            If the image has the wrong shape or no flux, or the read noise is negative.
+        """
+        if not read_noise_e >= 0:
+            raise ValueError(f"read_noise_e must be >= 0, got {read_noise_e}")
+        photons = self._image_and_flux(image_e)[1] / self.reference_image.sum()
+        photon_weight, read_weight = self._noise_weights
+        return photon_weight / photons + read_weight * (read_noise_e / photons) ** 2
 
     def noise_model(self, read_noise_e: float = 1.0, name: str = "zwfs") -> ModalNoiseModel:
         """The modal noise of this reconstructor (``eclips_wfs.noise.ModalNoiseModel``).

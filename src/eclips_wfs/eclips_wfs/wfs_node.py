@@ -27,8 +27,8 @@ from eclips_common import table1
 from eclips_common.msgconv import from_float64_field
 from eclips_common.node import LoopNode, run_node
 from eclips_common.params import (BASIS_FILE, DELAY_FRAMES, GRID_SIZE_PX, NUM_ACTUATORS_ACROSS, NUM_MODES,
-                                  PIXELS_ACROSS, RATE_HZ, RECORD_DECIMATION, RECORDED, TIMING, Param, ParameterError,
-                                  declare_parameters, load_file)
+                                  PIXELS_ACROSS, RATE_HZ, READ_NOISE_E, RECORD_DECIMATION, RECORDED, TIMING, Param,
+                                  ParameterError, declare_parameters, load_file)
 from eclips_common.qos import (LOOP_QOS, TOPIC_DM_STATE, TOPIC_OPD, TOPIC_RECORD_WFS_IMAGE,
                                TOPIC_WFS_IMAGE)
 from eclips_common.wire import WirePublisher, create_wire_subscription
@@ -52,7 +52,7 @@ PARAMS = [
     PIXELS_ACROSS,
     Param("dot_diameter_lod", DEFAULT_DOT_DIAMETER_LOD, "ZWFS dot diameter [lambda/D]", min_value=0.1, max_value=10.0),
     Param("magnitude_v", table1.MAGNITUDE_V, "V magnitude of the guide star", min_value=-10.0, max_value=25.0),
-    Param("read_noise_e", table1.READ_NOISE_E, "detector read noise [e- rms]", min_value=0.0, max_value=100.0),
+    READ_NOISE_E,
     Param("seed", 1, "seed of the photon and read noise", min_value=0),
     BASIS_FILE,
     NUM_MODES,
