@@ -135,7 +135,11 @@ def _measured_impulse_response(loop: LoopModel, a, b, frames: int) -> np.ndarray
 
 @pytest.mark.parametrize("rate_hz,delay_frames,a,b", [(100.0, 1.5, [0.4], [1.0]), (1000.0, 1.5, [0.7], [1.0]),
                                                       (100.0, 1.0, [0.6, -0.3, 0.1], [0.5, 0.2]),
-                                                      (1000.0, 2.3, [0.2, 0.05], [1.2, -0.25])])
+                                                      (1000.0, 2.3, [0.2, 0.05], [1.2, -0.25]),
+                                                      # trailing zero coefficients (an LQG's recursion can end
+                                                      # in one): the characteristic polynomial is trimmed
+                                                      (1000.0, 1.5, [0.3, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]),
+                                                      (100.0, 1.5, [0.3, 0.1], [0.9, 0.0, 0.0])])
 def test_measurement_noise_gain_is_the_energy_of_the_loop_s_response_to_one_noise_sample(rate_hz, delay_frames, a, b):
     loop = LoopModel(rate_hz, delay_frames)
     response = _measured_impulse_response(loop, a, b, 5000)

@@ -196,6 +196,12 @@ def test_modal_rtc_swap_updates_the_controlled_modes():
     assert rtc.controlled.tolist() == [True, True]
     with pytest.raises(ValueError, match="to replace 2"):
         rtc.swap_controllers(IntegratorBank([0.2]), np.zeros((4, 1)))
+    # A bank built without the loop's pole check, unstable in it: refused at the swap, and the
+    # controllers in use stay whole (the same bank, its controlled modes).
+    in_use = rtc.controllers
+    with pytest.raises(ValueError, match="not stable"):
+        rtc.swap_controllers(IntegratorBank([0.2, 1.5]), np.zeros((4, 2)))
+    assert rtc.controllers is in_use and rtc.controlled.tolist() == [True, True]
 
 
 def unstable_fit(config, pol_m, loop, fit_index, fixed):

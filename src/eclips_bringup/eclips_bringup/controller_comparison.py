@@ -20,7 +20,10 @@ ground-truth residual over the frames after ``--settle-s`` (learning included be
 and the mean dark-hole intensity of the run's APLC model at that modal variance
 (``eclips_analysis.analyze.build_contrast_model``); for the learned controllers, the
 total residual over each update period against the telemetry seconds the controller
-in use was fitted on (convergence). The document is rendered from the JSON alone;
+in use was fitted on (convergence). Each ratio of two controllers' residuals comes with its
+standard error, paired: both runs replay the same disturbance with the same WFS noise seed,
+so the error is that of their difference, from ``RESIDUAL_BLOCKS`` contiguous blocks of the
+settled frames (:func:`ratio_with_error`). The document is rendered from the JSON alone;
 ``tests/test_controller_comparison.py`` fails when they disagree.
 """
 from __future__ import annotations
@@ -51,6 +54,8 @@ CONTROLLERS = {
     "LQG": ("integrator", "lqg"),
 }
 _SWAP = re.compile(r"fit \d+ on (\d+) frames swapped in at WFS frame (\d+)")
+#: Contiguous blocks of the settled frames whose mean squared residuals give a ratio's standard error.
+RESIDUAL_BLOCKS = 20
 #: Sample B's PC1 vibration line [Hz] (eclips_disturbance.synthetic) and the band its PSD peak is sought in.
 LINE_HZ, LINE_BAND_HZ = 16.5, (15.5, 17.5)
 
@@ -63,6 +68,25 @@ def line_rejection(disturbance_m: np.ndarray, residual_m: np.ndarray, rate_hz: f
     band = (f_hz >= LINE_BAND_HZ[0]) & (f_hz <= LINE_BAND_HZ[1])
     peak = np.flatnonzero(band)[np.argmax(psd_disturbance[band])]
     return float(psd_disturbance[peak] / psd_residual[peak])
+
+
+def ratio_with_error(numerator_m2, denominator_m2) -> tuple[float, float]:
+    """Ratio of two runs' rms residuals and its standard error, from the block means (B,) of their
+    total squared residual over the same frames.
+
+    The ratio of the mean squares is ``R = sum(L) / sum(I)``; its error, by the delta
+    method, is the scatter of the paired ``L_b - R I_b`` over the blocks, ``std / sqrt(B)``,
+    over ``mean(I)``; the rms ratio is ``sqrt(R)``, its error half of R's relative one.
+    Blocks as long as the residual's correlation time or longer make the blocks nearly
+    independent (0.5 s here: 50 frames at 100 Hz, 500 at 1 kHz).
+    """
+    num, den = np.asarray(numerator_m2, dtype=float), np.asarray(denominator_m2, dtype=float)
+    if num.shape != den.shape or num.ndim != 1 or num.size < 2:
+        raise ValueError(f"block means must be two (B,) arrays with B >= 2, got {num.shape} and {den.shape}")
+    ratio_m2 = num.sum() / den.sum()
+    error_m2 = np.std(num - ratio_m2 * den, ddof=1) / np.sqrt(num.size) / den.mean()
+    ratio = float(np.sqrt(ratio_m2))
+    return ratio, float(error_m2 / (2.0 * ratio))
 
 
 def measure_run(bag: Path, settle_s: float, rate_hz: float, model_cache: dict) -> dict:
@@ -91,6 +115,8 @@ def measure_run(bag: Path, settle_s: float, rate_hz: float, model_cache: dict) -
             "residual_rms_m": float(np.sqrt(variance_m2.sum())),
             "line_rejection": line_rejection(disturbance[settled], values[settled], rate_hz),
             "dark_hole_mean": float(model_cache[key].mean_intensity(variance_m2)),
+            "block_variance_m2": [float(np.mean(block)) for block in
+                                  np.array_split(np.sum(values[settled] ** 2, axis=1), RESIDUAL_BLOCKS)],
             "swaps": len(swaps), "refused": refused, "convergence": convergence}
 
 
@@ -152,13 +178,10 @@ def render(doc: dict) -> str:
         lines += ["", f"Mode 1 (PC1) at its {LINE_HZ:g} Hz line, disturbance PSD / residual PSD: " + "; ".join(
             f"M_V {row['magnitude_v']:g}: " + ", ".join(f"{lab} {row[lab]['line_rejection']:.3g}" for lab in labels)
             for row in case["rows"]) + "."]
-        lines += ["", "Learned predictor / ARMA(2,2) oracle, residual: " + ", ".join(
-            f"M_V {row['magnitude_v']:g}: {row['learned predictor']['residual_rms_m'] / row['ARMA(2,2) oracle']['residual_rms_m']:.3f}"
-            for row in case["rows"]) + ".",
-            "", "LQG / integrator, residual: " + ", ".join(
-            f"M_V {row['magnitude_v']:g}: " + ("opened" if row["LQG"].get("opened") else
-                                              f"{row['LQG']['residual_rms_m'] / row['integrator']['residual_rms_m']:.3f}")
-            for row in case["rows"]) + ".", "",
+        lines += ["", "Learned predictor / ARMA(2,2) oracle, residual (paired standard error): "
+                  + _ratios(case, "learned predictor", "ARMA(2,2) oracle"),
+                  "", "LQG / integrator, residual (paired standard error): " + _ratios(case, "LQG", "integrator"),
+                  "",
             "Convergence (total residual [pm] over each update period, against the telemetry seconds the "
             "controller in use was fitted on):", ""]
         for row in case["rows"]:
@@ -169,6 +192,19 @@ def render(doc: dict) -> str:
                              f"{row[lab]['refused']} refused): {text}")
         lines.append("")
     return "\n".join(lines).rstrip() + "\n"
+
+
+def _ratios(case: dict, numerator: str, denominator: str) -> str:
+    """``M_V m: ratio +- error`` of two controllers' residuals at each magnitude of ``case``."""
+    cells = []
+    for row in case["rows"]:
+        num, den = row[numerator], row[denominator]
+        if num.get("opened") or den.get("opened"):
+            cells.append(f"M_V {row['magnitude_v']:g}: opened")
+            continue
+        ratio, error = ratio_with_error(num["block_variance_m2"], den["block_variance_m2"])
+        cells.append(f"M_V {row['magnitude_v']:g}: {ratio:.3f} +- {error:.3f}")
+    return ", ".join(cells) + "."
 
 
 def _floats(text: str) -> list[float]:

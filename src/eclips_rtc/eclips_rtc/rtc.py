@@ -113,12 +113,13 @@ class ModalRtc:
         self._set_controllers(controllers)
 
     def _set_controllers(self, controllers: ArmaBank) -> None:
-        self.controllers = controllers
-        # Read every frame (divergence detector): computed here, once per set of controllers.
-        self._controlled = np.any(controllers.a != 0, axis=1)
-        self._controlled.flags.writeable = False
-        self._noise_gain = np.array([measurement_noise_gain(self.loop, controllers.a[m], controllers.b[m])
-                                     for m in range(controllers.num_modes)])
+        # Read every frame (divergence detector): computed here, once per set of controllers,
+        # and before anything is replaced, so that a refusal leaves the controllers in use whole.
+        noise_gain = np.array([measurement_noise_gain(self.loop, controllers.a[m], controllers.b[m])
+                               for m in range(controllers.num_modes)])
+        controlled = np.any(controllers.a != 0, axis=1)
+        controlled.flags.writeable = False
+        self.controllers, self._controlled, self._noise_gain = controllers, controlled, noise_gain
 
     @property
     def num_modes(self) -> int:
@@ -163,6 +164,12 @@ class ModalRtc:
     def swap_controllers(self, controllers: ArmaBank, pol_m) -> None:
         """Replace the controllers between two frames, continuing from the past they would have made
         on the loop's pseudo-open-loop ``pol_m`` (N, K), oldest first (``ArmaBank.load_pol_history``).
+
+        Raises
+        ------
+        ValueError
+            For another number of modes, a bad ``pol_m`` or a closed loop that is not stable;
+            the controllers in use then stay.
         """
         if controllers.num_modes != self.num_modes:
             raise ValueError(f"{controllers.num_modes} controllers to replace {self.num_modes}")

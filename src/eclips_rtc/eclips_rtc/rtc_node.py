@@ -185,15 +185,20 @@ class RtcNode(LoopNode):
         if update is None:
             return
         what = f"{self.p['controller']} fit {update.fit_index} on {update.frames_used} frames"
-        if update.bank is None:
-            self.controller_updates_refused += 1
-            message = f"{what} refused: {update.refused}; the controllers in use stay"
-            self.get_logger().warning(message)
-        else:
+        refused = update.refused
+        if update.bank is not None:
             # Only the span the new loop takes to forget its start from rest: filtering the
             # whole window (10 s) in the frame's callback costs milliseconds, frames at 1 kHz.
             span = update.bank.settling_frames(self.telemetry.loop)
-            self.rtc.swap_controllers(update.bank, self.telemetry.pol_m(span))
+            try:
+                self.rtc.swap_controllers(update.bank, self.telemetry.pol_m(span))
+            except ValueError as exc:
+                refused = f"at the swap: {exc}"
+        if update.bank is None or refused:
+            self.controller_updates_refused += 1
+            message = f"{what} refused: {refused}; the controllers in use stay"
+            self.get_logger().warning(message)
+        else:
             self.controller_updates += 1
             message = f"{what} swapped in at WFS frame {frame_index}"
             self.get_logger().info(message)

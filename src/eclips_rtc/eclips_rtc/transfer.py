@@ -287,9 +287,11 @@ def measurement_noise_gain(loop: LoopModel, a, b) -> float:
                          f"is not stable, its measurement noise gain is infinite")
     sensitivity_num = controller_polynomials(a, b)[1]
     char = characteristic_polynomial(loop, a, b)
-    # Equal lengths: the ascending-in-z^-1 coefficients are then the descending-in-z ones tf2ss takes.
-    sensitivity_num = np.pad(sensitivity_num, (0, char.size - sensitivity_num.size))
-    state, inputs, outputs, direct = tf2ss(sensitivity_num, char)
+    # Equal lengths (either may be the longer: numpy trims trailing zeros, e.g. of b = [1, 0]): the
+    # ascending-in-z^-1 coefficients are then the descending-in-z ones tf2ss takes.
+    size = max(sensitivity_num.size, char.size)
+    state, inputs, outputs, direct = tf2ss(np.pad(sensitivity_num, (0, size - sensitivity_num.size)),
+                                           np.pad(char, (0, size - char.size)))
     if state.size == 0:
         return float(direct[0, 0] ** 2)
     gramian = solve_discrete_lyapunov(state, inputs @ inputs.T)
