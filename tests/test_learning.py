@@ -19,7 +19,7 @@ from eclips_rtc.learning import (LearningConfig, fit_pol_predictor, identify_vib
 from eclips_rtc.online import OnlineLearner, Update, fit_and_check
 from eclips_rtc.rtc import ModalRtc
 from eclips_rtc.telemetry import PolTelemetry
-from eclips_rtc.transfer import LoopModel, closed_loop_poles
+from eclips_rtc.transfer import LoopModel, closed_loop_poles, measurement_noise_gain
 
 LINE_HZ = 16.5
 
@@ -178,6 +178,14 @@ def test_swap_continues_from_the_past_the_new_recursion_would_have_made():
     last.load_pol_history(long_pol[-span:], plant)
     np.testing.assert_allclose(last.update(m_own), whole.update(m_own), rtol=0, atol=1e-2 * np.abs(a).sum())
     assert IntegratorBank([0.0, 0.0]).settling_frames(loop) == plant.size
+    # A bank checked for its loop keeps its poles and noise gains from the check: the same span, and the
+    # poles computed again for another loop.
+    checked, other = ArmaBank(a, b, loop), LoopModel(loop.rate_hz, 1.0)
+    assert checked.settling_frames(loop) == span
+    assert checked.settling_frames(other) == ArmaBank(a, b).settling_frames(other)
+    assert checked.settling_frames(other) != span
+    np.testing.assert_array_equal(checked.noise_gains, [measurement_noise_gain(loop, a[m], b[m]) for m in range(2)])
+    assert ArmaBank(a, b).noise_gains is None
     with pytest.raises(ValueError, match="measurements_m must be"):
         swapped.load_history(np.zeros((5, 3)), np.zeros((5, 2)))
     with pytest.raises(ValueError, match="pol_m must be"):

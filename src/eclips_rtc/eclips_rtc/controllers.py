@@ -14,7 +14,7 @@ import numpy as np
 from numpy.polynomial import polynomial as npoly
 from scipy.signal import lfilter
 
-from eclips_rtc.transfer import LoopModel, closed_loop_poles, pole_radius
+from eclips_rtc.transfer import LoopModel, closed_loop_poles, measurement_noise_gain, pole_radius
 
 # Controller poles may sit on the unit circle (the integrator's z = 1) but not
 # outside it; the tolerance absorbs np.roots round-off for b1 = 1.
@@ -45,7 +45,16 @@ class ArmaBank:
         Recursive coefficients ``b_1..b_p`` per mode (p may be 0).
     loop : LoopModel, optional
         When given, every mode's closed loop must also be stable (all poles of
-        the sampled loop inside the unit circle) or construction fails.
+        the sampled loop inside the unit circle) or construction fails; its
+        largest pole modulus and measurement noise gain are then computed here,
+        once (where the bank is built: a learner's worker, not the frame callback).
+
+    Attributes
+    ----------
+    loop : LoopModel or None
+        The loop the bank was checked for.
+    noise_gains : ndarray (K,) or None
+        Each mode's ``transfer.measurement_noise_gain`` in ``loop`` (None without a loop).
 
     Raises
     ------
@@ -68,6 +77,7 @@ class ArmaBank:
                 offset = 0 if name == "a" else 1
                 raise ValueError(f"mode {mode}: coefficient {name}{coef + offset} is "
                                  f"{arr[mode, coef]} (must be finite)")
+        radii = np.zeros(a.shape[0])
         for mode in range(a.shape[0]):
             if b.shape[1]:
                 radius = np.max(np.abs(np.roots(np.concatenate([[1.0], -b[mode]]))))
@@ -83,8 +93,13 @@ class ArmaBank:
                                      f"b = {b[mode].tolist()} make the closed loop unstable at "
                                      f"{loop.rate_hz} Hz, {loop.delay_frames} frames delay "
                                      f"(pole |z| = {radius:.6g})")
+                radii[mode] = radius
         self.a = a
         self.b = b
+        self.loop = loop
+        self._pole_radii = radii if loop is not None else None
+        self.noise_gains = None if loop is None else np.array(
+            [measurement_noise_gain(loop, a[m], b[m]) for m in range(a.shape[0])])
         self._measurements = np.zeros_like(a)
         self._commands = np.zeros_like(b)
 
@@ -146,9 +161,11 @@ class ArmaBank:
         modulus >= 1 - 1e-9).
         """
         shortest = max(self.a.shape[1], self.b.shape[1], loop.discrete_plant().size)
-        # An uncontrolled mode (a = 0) commands 0 from rest whatever its poles.
-        radius = max((pole_radius(loop, self.a[m], self.b[m]) for m in range(self.num_modes)
-                      if np.any(self.a[m])), default=0.0)
+        # An uncontrolled mode (a = 0) commands 0 from rest whatever its poles; the poles of the
+        # loop the bank was checked for are known (a swap asks for them in the frame's callback).
+        radii = (self._pole_radii if loop == self.loop else
+                 [pole_radius(loop, self.a[m], self.b[m]) for m in range(self.num_modes)])
+        radius = max((radii[m] for m in range(self.num_modes) if np.any(self.a[m])), default=0.0)
         if radius <= 0.0:
             return shortest
         if radius >= 1.0 - 1e-9:

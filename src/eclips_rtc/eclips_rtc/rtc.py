@@ -113,10 +113,12 @@ class ModalRtc:
         self._set_controllers(controllers)
 
     def _set_controllers(self, controllers: ArmaBank) -> None:
-        # Read every frame (divergence detector): computed here, once per set of controllers,
-        # and before anything is replaced, so that a refusal leaves the controllers in use whole.
-        noise_gain = np.array([measurement_noise_gain(self.loop, controllers.a[m], controllers.b[m])
-                               for m in range(controllers.num_modes)])
+        # Read every frame (divergence detector): once per set of controllers (a bank checked for this
+        # loop brings them), and before anything is replaced, so that a refusal leaves the controllers
+        # in use whole.
+        noise_gain = controllers.noise_gains if controllers.loop == self.loop else np.array(
+            [measurement_noise_gain(self.loop, controllers.a[m], controllers.b[m])
+             for m in range(controllers.num_modes)])
         controlled = np.any(controllers.a != 0, axis=1)
         controlled.flags.writeable = False
         self.controllers, self._controlled, self._noise_gain = controllers, controlled, noise_gain
