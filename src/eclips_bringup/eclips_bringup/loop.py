@@ -106,10 +106,10 @@ def check_names(params: ParameterFile, params_file: str) -> None:
 
 def _disagreements(params: ParameterFile) -> list[str]:
     """Each parameter of ``AGREED_PARAMETERS`` that two nodes of the loop would read differently."""
-    problems = []
+    problems, nodes = [], declared_params()
     for name in AGREED_PARAMETERS:
         values = {node: params.of(node).get(name, declared[name].default)
-                  for node, declared in declared_params().items() if name in declared}
+                  for node, declared in nodes.items() if name in declared}
         if len(set(map(repr, values.values()))) > 1:
             readings = ", ".join(f"{node} {value!r}" for node, value in values.items())
             problems.append(f"parameter '{name}' must be the same for every node that reads it (set it in "

@@ -98,8 +98,7 @@ class ArmaBank:
         self.b = b
         self.loop = loop
         self._pole_radii = radii if loop is not None else None
-        self.noise_gains = None if loop is None else np.array(
-            [measurement_noise_gain(loop, a[m], b[m]) for m in range(a.shape[0])])
+        self.noise_gains = None if loop is None else self._noise_gains_from_scratch(loop)
         self._measurements = np.zeros_like(a)
         self._commands = np.zeros_like(b)
 
@@ -151,6 +150,20 @@ class ArmaBank:
         n_c = min(c.shape[0], self._commands.shape[1])
         self._measurements[:, :n_m] = m[::-1][:n_m].T
         self._commands[:, :n_c] = c[::-1][:n_c].T
+
+    def _noise_gains_from_scratch(self, loop: LoopModel) -> np.ndarray:
+        return np.array([measurement_noise_gain(loop, self.a[m], self.b[m]) for m in range(self.num_modes)])
+
+    def noise_gains_in(self, loop: LoopModel) -> np.ndarray:
+        """Each mode's ``transfer.measurement_noise_gain`` (K,) in ``loop``: those of the check when
+        the bank was checked for it, else computed.
+
+        Raises
+        ------
+        ValueError
+            For a mode whose closed loop in ``loop`` is not stable.
+        """
+        return self.noise_gains if loop == self.loop else self._noise_gains_from_scratch(loop)
 
     def settling_frames(self, loop: LoopModel, tolerance: float = 1e-3) -> int:
         """Frames after which the slowest mode's closed-loop free response is below ``tolerance`` of its start.

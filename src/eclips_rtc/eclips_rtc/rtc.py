@@ -15,7 +15,7 @@ import numpy as np
 from eclips_wfs.calibration import Calibration
 
 from .controllers import ArmaBank
-from .transfer import LoopModel, measurement_noise_gain
+from .transfer import LoopModel
 
 CONTROLLER_KINDS = ("integrator", "predictive")
 
@@ -116,9 +116,7 @@ class ModalRtc:
         # Read every frame (divergence detector): once per set of controllers (a bank checked for this
         # loop brings them), and before anything is replaced, so that a refusal leaves the controllers
         # in use whole.
-        noise_gain = controllers.noise_gains if controllers.loop == self.loop else np.array(
-            [measurement_noise_gain(self.loop, controllers.a[m], controllers.b[m])
-             for m in range(controllers.num_modes)])
+        noise_gain = controllers.noise_gains_in(self.loop)
         controlled = np.any(controllers.a != 0, axis=1)
         controlled.flags.writeable = False
         self.controllers, self._controlled, self._noise_gain = controllers, controlled, noise_gain

@@ -35,7 +35,7 @@ DIVERGENCE_WINDOW_FRAMES = 10
 #: How far (in rms) the windowed residual must pass the rms the WFS noise alone gives a
 #: stable loop before it counts as divergence. With the noise's echo through the loop
 #: in the expectation, the mean square of pure noise over 10 frames of one mode passes
-#: 3^2 its mean with a probability of ~1e-14 (chi-square, 10 degrees of freedom); a
+#: 3^2 its mean with a probability of ~5e-15 (chi-square, 10 degrees of freedom); a
 #: loop growing 5 % a frame takes 23 frames to go from the noise to 3x it.
 DIVERGENCE_NOISE_FACTOR = 3.0
 

@@ -279,13 +279,12 @@ def measurement_noise_gain(loop: LoopModel, a, b) -> float:
     ValueError
         For a closed loop that is not stable (the variance is infinite).
     """
-    num, _ = controller_polynomials(a, b)
+    num, sensitivity_num = controller_polynomials(a, b)
     if not np.any(num):
         return 1.0
     if not is_stable(loop, a, b):
         raise ValueError(f"controller a = {np.ravel(a).tolist()}, b = {np.ravel(b).tolist()}: the closed loop "
                          f"is not stable, its measurement noise gain is infinite")
-    sensitivity_num = controller_polynomials(a, b)[1]
     char = characteristic_polynomial(loop, a, b)
     # Equal lengths (either may be the longer: numpy trims trailing zeros, e.g. of b = [1, 0]): the
     # ascending-in-z^-1 coefficients are then the descending-in-z ones tf2ss takes.
