@@ -94,6 +94,9 @@ def test_realtime_100hz_for_20s_loses_no_frame_and_reports_late_ones(small_run):
             args += ["--" + name.replace("_", "-"), str(value)]
     result = subprocess.run(args, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stdout + result.stderr
+    # Composed (the default) in real time: the loop's messages go by direct calls (eclips_common.intra).
+    assert "delivered in the process, without DDS: /dm/state, /rtc/command, /telescope/opd, /wfs/image" in \
+        result.stdout + result.stderr
     rows = {line.split()[0]: line.split() for line in result.stdout.splitlines()
             if line.split() and line.split()[0] in ("telescope", "wfs", "rtc", "dm", "recorder")}
     header = next(line.split() for line in result.stdout.splitlines() if line.startswith("node"))

@@ -15,7 +15,7 @@ import pytest
 
 #: The ROS-free core of each package: every module of these packages is here or in ROS_SIDE.
 CORE_MODULES = {
-    "eclips_common": ("param_file", "table1", "share", "scheduler", "timing_log", "isolation", "watchdog"),
+    "eclips_common": ("param_file", "table1", "share", "scheduler", "timing_log", "isolation", "watchdog", "intra"),
     "eclips_wfs": ("zwfs", "detector", "calibration", "calibrate", "noise", "photometry", "sensor"),
     "eclips_rtc": ("transfer", "controllers", "optimize", "rtc", "safety", "telemetry", "learning", "online"),
     "eclips_dm": ("dm", "driver", "state"),

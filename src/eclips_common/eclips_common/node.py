@@ -16,6 +16,7 @@ from rclpy.task import Future
 
 from eclips_msgs.msg import LoopEvent, LoopStatus
 
+from . import intra
 from .msgconv import stamp_from_seconds
 from .params import TIMING, Param, ParameterError, declare_parameters
 from .qos import LOOP_QOS, RECORD_QOS, STATUS_QOS, TOPIC_EVENTS, TOPIC_STATUS
@@ -139,15 +140,41 @@ class LoopNode(Node):
         self.events_pub.publish(event)
 
     def call_at(self, time_s: float, action) -> None:
-        """Run ``action()`` at wall-clock ``time_s`` on the node's real-time thread.
+        """Run ``action()`` at wall-clock ``time_s`` on the real-time thread.
 
         Real-time pacing (telescope frames, DM application) goes through a
         :class:`WallClockScheduler`, not rclpy timers (cost and dropped ticks, see
         its module); an action that raises is reported in the status and logged.
+        The nodes of one process (``run_nodes``) share one real-time thread: with
+        a thread each, the telescope's and the DM's threads and the executor's
+        passed the GIL between them several times a frame (composed, 250 Hz:
+        78 % of a core with a thread each, 58 % with one, ``bench_loop.py``).
         """
         if self._scheduler is None:
-            self._scheduler = WallClockScheduler(on_error=self._on_scheduled_error, name=f"{self.get_name()}-rt")
-        self._scheduler.call_at(time_s, action)
+            bus = intra.current()
+            if bus is None:
+                self._scheduler = WallClockScheduler(name=f"{self.get_name()}-rt")
+            else:
+                self._scheduler = process_scheduler(bus)
+        self._scheduler.call_at(time_s, lambda: self._run_scheduled(action))
+
+    def _run_scheduled(self, action) -> None:
+        try:
+            action()
+        except Exception as error:  # the node's own report; the thread goes on with the next action
+            self._on_scheduled_error(error)
+
+    def create_timer(self, timer_period_sec, callback, *args, **kwargs):
+        """rclpy's, run under the process's lock when the process has an intra-process bus (:mod:`.intra`)."""
+        bus = intra.current()
+        return super().create_timer(timer_period_sec, callback if bus is None else bus.serialized(callback),
+                                    *args, **kwargs)
+
+    def create_subscription(self, msg_type, topic, callback, *args, **kwargs):
+        """rclpy's, run under the process's lock when the process has an intra-process bus (:mod:`.intra`)."""
+        bus = intra.current()
+        return super().create_subscription(msg_type, topic, callback if bus is None else bus.serialized(callback),
+                                           *args, **kwargs)
 
     def _on_scheduled_error(self, error: Exception) -> None:
         self.last_message = f"real-time action failed: {type(error).__name__}: {error}"
@@ -161,7 +188,7 @@ class LoopNode(Node):
         return 0
 
     def destroy_node(self):
-        if self._scheduler is not None:
+        if self._scheduler is not None and intra.current() is None:
             self._scheduler.stop()
         return super().destroy_node()
 
@@ -239,6 +266,17 @@ class LoopNode(Node):
         self._status_pub.publish(self.status())
 
 
+_PROCESS_SCHEDULER: WallClockScheduler | None = None
+
+
+def process_scheduler(bus: intra.IntraProcessBus) -> WallClockScheduler:
+    """The one real-time thread of the process's nodes; its actions run under ``bus.lock``."""
+    global _PROCESS_SCHEDULER
+    if _PROCESS_SCHEDULER is None:
+        _PROCESS_SCHEDULER = WallClockScheduler(name="loop-rt", lock=bus.lock)
+    return _PROCESS_SCHEDULER
+
+
 def make_executor(context=None):
     """The executor the nodes spin in.
 
@@ -262,9 +300,10 @@ def run_nodes(node_classes, args=None) -> int:
     """Process entry point: init, build the nodes, spin until SIGINT/SIGTERM, clean up.
 
     Several nodes in one process (a composed deployment) share one context, hence
-    one DDS participant: Fast DDS then delivers between them in the process,
-    without the transport. They spin in one executor, on one thread, like the
-    nodes of a ROS 2 component container.
+    one DDS participant, one executor and one real-time thread, like the nodes of
+    a ROS 2 component container. In real time the messages between them go by
+    direct calls (:mod:`.intra`); in lockstep Fast DDS delivers them in the
+    process, without the transport. Either way one callback runs at a time.
 
     A :class:`ParameterError` at construction exits with status 2 and the message
     naming the parameter, before any topic is touched; so does a
@@ -298,11 +337,15 @@ def run_nodes(node_classes, args=None) -> int:
         rclpy.try_shutdown()
         return 2
 
+    bus = intra.install()
     for node_class in node_classes:
         try:
             nodes.append(node_class())
         except (ParameterError, ValueError) as exc:
             return refuse(str(exc))
+    direct = bus.seal(direct=len(nodes) > 1 and all(node.timing == "realtime" for node in nodes))
+    if direct:
+        nodes[0].get_logger().info(f"delivered in the process, without DDS: {', '.join(direct)}")
     top = max(nodes, key=lambda node: node.realtime_priority)
     try:
         # After the nodes are built: DDS starts its threads with the participant (the
@@ -324,6 +367,8 @@ def run_nodes(node_classes, args=None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        if _PROCESS_SCHEDULER is not None:
+            _PROCESS_SCHEDULER.stop()
         for node in nodes:
             node.drain(executor)
         for node in nodes:

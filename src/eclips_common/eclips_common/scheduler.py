@@ -9,6 +9,7 @@ from it (publishing is thread-safe), the node's executor keeps the callbacks.
 """
 from __future__ import annotations
 
+import contextlib
 import heapq
 import itertools
 import threading
@@ -27,10 +28,14 @@ class WallClockScheduler:
         ends the thread.
     name : str
         Thread name (shows in profilers).
+    lock : context manager, optional
+        Held while each action runs (the process's lock of :mod:`.intra`).
     """
 
-    def __init__(self, on_error: Callable[[Exception], None] | None = None, name: str = "wall-clock"):
+    def __init__(self, on_error: Callable[[Exception], None] | None = None, name: str = "wall-clock",
+                 lock=None):
         self._on_error = on_error
+        self._lock = contextlib.nullcontext() if lock is None else lock
         self._heap: list = []
         self._order = itertools.count()
         self._wake = threading.Condition()
@@ -71,7 +76,8 @@ class WallClockScheduler:
                     return
                 _, _, action = heapq.heappop(self._heap)
             try:
-                action()
+                with self._lock:
+                    action()
             except Exception as error:  # reported, and the loop goes on with the next action
                 if self._on_error is None:
                     raise

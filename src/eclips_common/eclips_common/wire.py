@@ -27,6 +27,7 @@ import struct
 import numpy as np
 from rclpy.duration import Duration
 
+from . import intra
 from .msgconv import stamp_from_seconds
 
 _ENCAPSULATION = b"\x00\x01\x00\x00"
@@ -213,6 +214,9 @@ class WirePublisher:
         self.codec = WireCodec(msg_type)
         self.topic = topic
         self.publisher = node.create_publisher(msg_type, topic, qos)
+        self.bus = intra.current()
+        if self.bus is not None:
+            self.bus.advertise(topic)
         self.ack_window = ack_window
         self.ack_timeout = Duration(seconds=ack_timeout_s)
         self.on_ack_timeout = on_ack_timeout
@@ -224,7 +228,14 @@ class WirePublisher:
         return data
 
     def publish_bytes(self, data: bytes) -> None:
-        self.publisher.publish(data)
+        """Send ``data``: directly to the readers in this process (:mod:`.intra`), by DDS to the others."""
+        if self.bus is None or not self.bus.readers(self.topic):
+            self.publisher.publish(data)
+        else:
+            self.bus.deliver(self.topic, data)
+            # Readers delivered directly have no DDS subscription: any matched one is in another process.
+            if self.publisher.get_subscription_count():
+                self.publisher.publish(data)
         self.sent += 1
         if self.ack_window and self.sent % self.ack_window == 0 and \
                 not self.publisher.wait_for_all_acked(self.ack_timeout) and self.on_ack_timeout is not None:
@@ -232,14 +243,18 @@ class WirePublisher:
                                 f"within {self.ack_timeout.nanoseconds / 1e9:g} s: publishing on, it may lose some")
 
     def get_subscription_count(self) -> int:
-        return self.publisher.get_subscription_count()
+        """Matched readers: by DDS, and in this process directly."""
+        direct = self.bus.readers(self.topic) if self.bus is not None else 0
+        return self.publisher.get_subscription_count() + direct
 
 
 def create_wire_subscription(node, msg_type, topic: str, callback, qos, on_error=None):
     """A raw subscription whose ``callback`` gets the decoded field dict of each message.
 
     A message that does not decode goes to ``on_error(message)`` (the node counts
-    it rejected) instead of raising in the executor.
+    it rejected) instead of raising in the executor. In a process with an
+    intra-process bus the callback may also be called directly by a publisher of
+    the process (:mod:`.intra`).
     """
     codec = WireCodec(msg_type)
 
@@ -253,5 +268,9 @@ def create_wire_subscription(node, msg_type, topic: str, callback, qos, on_error
             return
         callback(values)
 
-    return node.create_subscription(msg_type, topic, take, qos, raw=True)
+    subscription = node.create_subscription(msg_type, topic, take, qos, raw=True)
+    bus = intra.current()
+    if bus is not None:
+        bus.subscribe(topic, take, node, subscription)
+    return subscription
 

@@ -41,6 +41,7 @@ import time
 
 import numpy as np
 
+from eclips_common import intra
 from eclips_common.msgconv import from_float64_field
 from eclips_common.node import LoopNode, run_node
 from eclips_common.params import (DELAY_FRAMES, NUM_MODES, PIXELS_ACROSS, RATE_HZ, READ_NOISE_E, RECORDED, TIMING,
@@ -339,6 +340,9 @@ class RtcNode(LoopNode):
         old: answering them in turn would keep the RTC behind (every decode and
         callback costs time the loop needs). The older ones are skipped unread.
         """
+        bus = intra.current()
+        if bus is not None and bus.readers(TOPIC_WFS_IMAGE):
+            return None  # delivered by a direct call (eclips_common.intra): nothing queues behind a frame
         newest = None
         while True:
             with self.image_sub.handle:

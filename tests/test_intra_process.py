@@ -1,0 +1,125 @@
+"""Intra-process delivery (eclips_common.intra): direct calls in order, never nested, one callback at a time."""
+import threading
+import time
+
+import pytest
+
+from eclips_common.intra import IntraProcessBus
+
+
+class FakeNode:
+    def __init__(self):
+        self.destroyed = []
+
+    def destroy_subscription(self, subscription):
+        self.destroyed.append(subscription)
+
+
+def direct_bus(*topics):
+    bus = IntraProcessBus()
+    for topic in topics:
+        bus.advertise(topic)
+    return bus
+
+
+def test_only_topics_published_and_read_in_the_process_go_direct_and_lose_their_dds_readers():
+    node = FakeNode()
+    bus = direct_bus("/a", "/b")
+    bus.subscribe("/a", lambda data: None, node, "sub_a")
+    bus.subscribe("/c", lambda data: None, node, "sub_c")   # published in another process
+    assert bus.seal(direct=True) == ["/a"]
+    assert node.destroyed == ["sub_a"]
+    assert (bus.readers("/a"), bus.readers("/b"), bus.readers("/c")) == (1, 0, 0)
+
+
+def test_a_bus_sealed_for_dds_delivers_nothing_and_keeps_every_subscription():
+    node, got = FakeNode(), []
+    bus = direct_bus("/a")
+    bus.subscribe("/a", got.append, node, "sub_a")
+    assert bus.seal(direct=False) == []
+    bus.deliver("/a", b"x")
+    assert (got, node.destroyed, bus.readers("/a")) == ([], [], 0)
+
+
+def test_publishers_and_readers_after_the_seal_are_refused_by_topic():
+    bus = direct_bus()
+    bus.seal(direct=True)
+    with pytest.raises(RuntimeError, match="/late: .* sealed"):
+        bus.subscribe("/late", lambda data: None)
+    with pytest.raises(RuntimeError, match="/late: .* sealed"):
+        bus.advertise("/late")
+
+
+def test_a_message_published_in_a_callback_is_delivered_after_it_in_publication_order():
+    bus = direct_bus("/image", "/command")
+    log = []
+
+    def wfs(data):
+        log.append(("wfs in", data))
+        bus.deliver("/command", data + b"-cmd")
+        log.append(("wfs out", data))
+
+    bus.subscribe("/image", wfs)
+    bus.subscribe("/image", lambda data: log.append(("recorder", data)))
+    bus.subscribe("/command", lambda data: log.append(("dm", data)))
+    bus.seal(direct=True)
+    bus.deliver("/image", b"k")
+    # Every reader of the image first, then the command its first reader published.
+    assert log == [("wfs in", b"k"), ("wfs out", b"k"), ("recorder", b"k"), ("dm", b"k-cmd")]
+
+
+def test_a_chain_of_ten_thousand_frames_is_a_loop_not_a_recursion():
+    bus = direct_bus("/frame")
+    seen = []
+
+    def next_frame(data):
+        k = int(data)
+        seen.append(k)
+        if k < 10_000:
+            bus.deliver("/frame", str(k + 1).encode())
+
+    bus.subscribe("/frame", next_frame)
+    bus.seal(direct=True)
+    bus.deliver("/frame", b"0")
+    assert seen == list(range(10_001))
+
+
+def test_a_failing_reader_breaks_its_chain_only_and_the_next_delivery_works():
+    bus = direct_bus("/a", "/b")
+    got = []
+
+    def fails(data):
+        bus.deliver("/b", data)
+        raise ValueError("bad frame")
+
+    bus.subscribe("/a", fails)
+    bus.subscribe("/b", got.append)
+    bus.seal(direct=True)
+    with pytest.raises(ValueError, match="bad frame"):
+        bus.deliver("/a", b"1")
+    assert got == []               # queued behind the failure, dropped with it
+    bus.deliver("/b", b"2")        # not queued behind a chain that is over
+    assert got == [b"2"]
+
+
+def test_deliveries_and_serialized_callbacks_of_two_threads_never_overlap():
+    bus = direct_bus("/a")
+    inside, overlaps = [], []
+
+    def slow(_):
+        inside.append(1)
+        if len(inside) > 1:
+            overlaps.append(len(inside))
+        time.sleep(0.002)
+        inside.pop()
+
+    bus.subscribe("/a", slow)
+    bus.seal(direct=True)
+    timer_callback = bus.serialized(slow)
+    threads = [threading.Thread(target=lambda: [bus.deliver("/a", b"x") for _ in range(30)]),
+               threading.Thread(target=lambda: [timer_callback(None) for _ in range(30)])]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert overlaps == []
