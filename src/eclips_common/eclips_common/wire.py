@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import importlib
 import struct
+import time
 
 import numpy as np
 from rclpy.duration import Duration
@@ -205,6 +206,13 @@ class WirePublisher:
         Longest such wait [s]; past it ``on_ack_timeout(message)`` is called and
         publishing goes on (what the reader then loses, it counts).
     on_ack_timeout : callable(str), optional
+
+    Attributes
+    ----------
+    sent_at_s : float
+        Wall time [s] the last message was handed to its transport. A reader in
+        the process is called from ``publish``, so the time ``publish`` returns
+        would include the readers' work: hop timings use this one.
     """
 
     def __init__(self, node, msg_type, topic: str, qos, ack_window: int = 0, ack_timeout_s: float = 5.0,
@@ -221,6 +229,7 @@ class WirePublisher:
         self.ack_timeout = Duration(seconds=ack_timeout_s)
         self.on_ack_timeout = on_ack_timeout
         self.sent = 0
+        self.sent_at_s = float("nan")
 
     def publish(self, values: dict) -> bytes:
         data = self.codec.encode(values)
@@ -229,6 +238,7 @@ class WirePublisher:
 
     def publish_bytes(self, data: bytes) -> None:
         """Send ``data``: directly to the readers in this process (:mod:`.intra`), by DDS to the others."""
+        self.sent_at_s = time.time()
         if self.bus is None or not self.bus.readers(self.topic):
             self.publisher.publish(data)
         else:

@@ -151,7 +151,7 @@ class TelescopeNode(LoopNode):
         if self.record_pub is not None and k % self.decimation == 0:
             self.record_pub.publish_bytes(data)
         self.times.mark("exposure_end", k, exposure_end_s)
-        self.times.mark("published", k, time.time())
+        self.times.mark("published", k, self.pub.sent_at_s)
         self.count_processed(k, started)
         self.frame_index += 1
 

@@ -307,7 +307,7 @@ class RtcNode(LoopNode):
                 command_m = self.rtc.control(estimate_m)
                 truth["pseudo_open_loop_m"] = self.telemetry.add(measured_m, command_m)
                 self.publish_command(command_m, exposure_end_s, stamp, record=truth)
-                self.times.mark("published", k, time.time())
+                self.times.mark("published", k, self.cmd_pub.sent_at_s)
                 if self.learner is not None:
                     self.learner.frame(self.telemetry)
         self.count_processed(k, started)

@@ -200,7 +200,7 @@ class WfsNode(LoopNode):
             "pupil_id": frame["pupil_id"], "star_magnitude_v": float(self.p["magnitude_v"]),
             "image_e": result.image_e, "basis_id": self.basis.basis_id if self.basis is not None else "",
             "true_disturbance_m": truths[0], "true_residual_m": truths[1]})
-        self.times.mark("published", k, time.time())
+        self.times.mark("published", k, self.image_pub.sent_at_s)
         if self.record_pub is not None and k % self.decimation == 0:
             self.record_pub.publish_bytes(data)
         self.count_processed(k, started)
