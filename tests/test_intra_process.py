@@ -123,3 +123,53 @@ def test_deliveries_and_serialized_callbacks_of_two_threads_never_overlap():
     for thread in threads:
         thread.join()
     assert overlaps == []
+
+
+class FakeDdsPublisher:
+    def __init__(self, remote_readers):
+        self.remote_readers = remote_readers
+        self.published = []
+
+    def publish(self, data):
+        self.published.append(data)
+
+    def get_subscription_count(self):
+        return self.remote_readers
+
+
+class FakeRosNode:
+    def __init__(self, remote_readers):
+        self.dds = FakeDdsPublisher(remote_readers)
+
+    def create_publisher(self, msg_type, topic, qos):
+        return self.dds
+
+
+@pytest.mark.parametrize("remote_readers", [0, 1])
+def test_a_publisher_marks_its_send_before_its_direct_readers_work_and_uses_dds_only_for_remote_readers(
+        remote_readers):
+    from rclpy.qos import QoSProfile
+
+    from eclips_common import intra
+    from eclips_common.wire import WirePublisher
+    from eclips_msgs.msg import DmCommand
+
+    bus = intra.install()
+    try:
+        node = FakeRosNode(remote_readers)
+        pub = WirePublisher(node, DmCommand, "/rtc/command", QoSProfile(depth=10))
+        entered_s = []
+
+        def slow_reader(data):
+            entered_s.append(time.time())
+            time.sleep(0.02)
+
+        bus.subscribe("/rtc/command", slow_reader)
+        bus.seal(direct=True)
+        data = pub.publish({"frame_index": 7})
+        returned_s = time.time()
+    finally:
+        intra.uninstall()
+    # The hop timings read sent_at_s: it must not include the reader's 20 ms.
+    assert pub.sent_at_s <= entered_s[0] and returned_s - pub.sent_at_s >= 0.02
+    assert node.dds.published == [data] * remote_readers

@@ -6,6 +6,9 @@ one-shot timer (create, fire, destroy) about 200 us (measured here), and under
 load a periodic timer drops ticks. A sleeping thread costs a wake-up. Actions
 run on that thread, one at a time, in time order; rclpy publishers may be used
 from it (publishing is thread-safe), the node's executor keeps the callbacks.
+The nodes of one process share one such thread (``node.process_scheduler``):
+one wake-up a frame instead of one per node, and the GIL is not passed between
+them.
 """
 from __future__ import annotations
 
