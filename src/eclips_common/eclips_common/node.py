@@ -188,7 +188,8 @@ class LoopNode(Node):
         return 0
 
     def destroy_node(self):
-        if self._scheduler is not None and intra.current() is None:
+        # The process's shared thread outlives any one node: run_nodes stops it.
+        if self._scheduler is not None and self._scheduler is not _PROCESS_SCHEDULER:
             self._scheduler.stop()
         return super().destroy_node()
 
