@@ -54,19 +54,20 @@ STAGE_NAMES = {"telescope": "telescope exposure-averaged OPD",
                "rtc": "RTC estimate + control",
                "dm": "DM command -> OPD"}
 DELAY_FRAMES = 1.5
-MAGNITUDE_V = 5.0
 SEED = 1
 
 
 class Loop:
     """The loop's objects, as the nodes build them."""
 
-    def __init__(self, grid_size_px: int, pixels_across: int, rate_hz: float, num_modes: int):
+    def __init__(self, grid_size_px: int, pixels_across: int, rate_hz: float, num_modes: int,
+                 magnitude_v: float):
         self.period_s = 1.0 / rate_hz
+        self.magnitude_v = magnitude_v
         pupil = make_luvoir_a_pupil(grid_size_px)
         _, fast = make_zwfs_pair(pupil, dot_diameter_lod=1.06)
         self.detector = ZwfsDetector(fast, pixels_across, read_noise_e=1.0)
-        self.exposure = ExposureModel(self.detector, MAGNITUDE_V, self.period_s, SEED)
+        self.exposure = ExposureModel(self.detector, magnitude_v, self.period_s, SEED)
         if grid_size_px == 128:
             self.source = TelescopeSource.from_bag(BAG, rate_hz)
             self.basis = PcaBasis.load(BAG / "basis.npz")
@@ -142,7 +143,7 @@ class Baseline:
         f = intensity.shape[-1] // n_cam
         binned = intensity.reshape(n_cam, f, n_cam, f).mean(axis=(-3, -1))
         mean_e = binned * float(detector.budget.photons_per_pixel(
-            MAGNITUDE_V, self.loop.period_s, n_cam))
+            self.loop.magnitude_v, self.loop.period_s, n_cam))
         if np.any(mean_e < 0):
             raise ValueError("mean_e must be >= 0")
         bright = mean_e >= GAUSSIAN_PHOTON_THRESHOLD_E
@@ -292,6 +293,8 @@ def main(argv=None) -> int:
     parser.add_argument("--warmup", type=int, default=200, help="frames run before timing")
     parser.add_argument("--rate-hz", type=float, default=1000.0, help="loop rate")
     parser.add_argument("--num-modes", type=int, default=10, help="controlled modes")
+    parser.add_argument("--magnitude-v", type=float, default=5.0,
+                        help="star magnitude (0: every WFS pixel above the Gaussian photon-noise threshold at 1 kHz)")
     parser.add_argument("--keep", type=int, default=100, help="frames whose outputs are compared")
     parser.add_argument("--rounds", type=int, default=4,
                         help="alternating before/after runs the timed frames are split into")
@@ -300,11 +303,11 @@ def main(argv=None) -> int:
         parser.error("--frames, --keep and --rounds must be >= 1, --warmup >= 0")
 
     t0 = time.perf_counter()
-    loop = Loop(args.grid_size_px, args.pixels_across, args.rate_hz, args.num_modes)
+    loop = Loop(args.grid_size_px, args.pixels_across, args.rate_hz, args.num_modes, args.magnitude_v)
     baseline = Baseline(loop)
     print(f"set-up {time.perf_counter() - t0:.1f} s: {args.grid_size_px} px grid, "
           f"{args.pixels_across} px camera, {loop.basis.num_modes} basis modes, {args.num_modes} "
-          f"controlled, {args.rate_hz:g} Hz, m_V = {MAGNITUDE_V:g}, "
+          f"controlled, {args.rate_hz:g} Hz, m_V = {args.magnitude_v:g}, "
           f"OPENBLAS_NUM_THREADS={os.environ['OPENBLAS_NUM_THREADS']}")
     # Rounds alternate before and after, so that a change of the machine's load
     # (other users of the shared cores) weighs on both alike.

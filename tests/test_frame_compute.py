@@ -98,7 +98,7 @@ def reference_noise(mean_e, read_noise_e, rng):
     return noisy
 
 
-@pytest.mark.parametrize("case", ["all dim", "bright and dark", "dark"])
+@pytest.mark.parametrize("case", ["all dim", "bright and dark", "dark", "all bright"])
 def test_noise_draws_are_the_formula_s(fast, case):
     detector = ZwfsDetector(fast, 32, read_noise_e=1.7)
     mean_e = np.random.default_rng(3).uniform(200, 900, (32, 32))
@@ -107,6 +107,8 @@ def test_noise_draws_are_the_formula_s(fast, case):
         mean_e[-3:, :5] = 0
     elif case == "dark":
         mean_e[:] = 0
+    elif case == "all bright":  # m_V 0 at 1 kHz: 1.8e5 e- a lit pixel
+        mean_e *= 300
     got = detector.add_noise(mean_e, np.random.default_rng([7, 11]))
     np.testing.assert_array_equal(got, reference_noise(mean_e, 1.7, np.random.default_rng([7, 11])))
 
