@@ -123,8 +123,8 @@ class ZwfsDetector:
 
         The draws, and so the images, are those of the full-array formula
         (one standard normal per pixel, then Poisson for the dim lit pixels in
-        order); only the arithmetic of the usual cases (every pixel lit and none
-        bright, or every pixel bright) skips its no-op terms.
+        order); only the arithmetic of the usual case (no bright pixel, every
+        pixel lit) skips its no-op terms.
         """
         if not isinstance(rng, np.random.Generator):
             raise ValueError("rng must be a numpy.random.Generator")
@@ -132,15 +132,6 @@ class ZwfsDetector:
         lowest_e = mean_e.min(initial=np.inf)
         if lowest_e < 0:
             raise ValueError("mean_e must be >= 0")
-        if lowest_e >= GAUSSIAN_PHOTON_THRESHOLD_E:
-            # Every pixel bright (m_V 0 at 1 kHz: 1.8e5 e- a lit pixel): the one normal
-            # draw carries both noises, photon_e + sqrt(photon_e + read^2) * z with the
-            # same roundings as below, and no mask or Poisson call is needed.
-            noisy = mean_e + self.read_noise_e ** 2
-            np.sqrt(noisy, out=noisy)
-            noisy *= rng.standard_normal(mean_e.shape)
-            noisy += mean_e
-            return noisy
         # Two reductions settle the usual case (every pixel lit, none bright, no NaN)
         # without the masks: None stands for an all-False ``bright`` and an all-True ``dim``.
         usual = lowest_e > 0 and mean_e.max(initial=0.0) < GAUSSIAN_PHOTON_THRESHOLD_E
