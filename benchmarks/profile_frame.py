@@ -1,13 +1,15 @@
-"""Where one real-time frame's CPU goes: a sampling profile of the loop's process, per stage.
+"""Where one frame's CPU goes, in real time or in lockstep: a sampling profile of the loop's process, per stage.
 
 Run::
 
     ./eclips exec pip install py-spy                          # once: the sampler (not a dependency)
     ./eclips exec python benchmarks/profile_frame.py          # composed, 1 kHz, 64 px grid and WFS
     ./eclips exec python benchmarks/profile_frame.py --rate-hz 234 --profile-s 20
+    ./eclips exec python benchmarks/profile_frame.py --timing lockstep --grid-size-px 128   # the demo's
 
-The loop runs in real time as ``eclips_loop`` starts it (sample B, integrator on
-10 modes, M_V = 0, recorder on, ``--deployment composed``); after
+The loop runs as ``eclips_loop`` starts it (sample B, integrator on 10 modes,
+M_V = 0, recorder on, ``--deployment composed``), in real time or in lockstep
+(``--timing``; a lockstep run is stopped by SIGINT once profiled); after
 ``--warmup-s`` the process of the loop's nodes is sampled by py-spy for
 ``--profile-s`` (``--nonblocking``: the process is never stopped, so the
 profile does not slow what it measures). py-spy keeps only the samples of a
@@ -16,7 +18,8 @@ given to the innermost stage on its stack (``STAGES``: physics, the messages'
 encoding, checks and delivery, the nodes' own Python); a sample whose stack
 has none goes to ``other``. A thread's CPU a frame is the kernel's count
 (``/proc/<pid>/task/<tid>/stat``) over the profile window divided by the frames
-in it; the stages split it in the proportions of the thread's samples. The physics rows can be set beside
+in it (real time: rate x window; lockstep: the commands the recorder received
+in the window); the stages split it in the proportions of the thread's samples. The physics rows can be set beside
 ``benchmarks/bench_frame_compute.py``, which times the same objects with no
 node around them.
 """
@@ -41,7 +44,7 @@ STAGES = (
     ("WFS: DM mean over the exposure", ("DmHistory.mean_opd_m",)),
     ("WFS: exposure, rest (noise seed, residual)", ("ExposureModel.expose",)),
     ("WFS: ground-truth projection", ("PcaBasis.project",)),
-    ("telescope: exposure-averaged OPD", ("TelescopeSource.exposure_averaged_opd_m",)),
+    ("telescope: exposure-averaged OPD", ("TelescopeSource.",)),
     ("RTC: estimate", ("ModalRtc.estimate",)),
     ("RTC: control", ("ModalRtc.control",)),
     ("RTC: noise and divergence check", ("ModalRtc.measured_noise_var_m2", "DivergenceDetector.update")),
@@ -118,8 +121,20 @@ def loop_process_pid(parent_pid: int, marker: str, timeout_s: float) -> int:
     raise RuntimeError(f"no process with {marker!r} under pid {parent_pid} after {timeout_s:g} s")
 
 
+def commands_received(bag: Path, start_ns: int, stop_ns: int) -> int:
+    """Commands (one a frame) the recorder received between ``start_ns`` and ``stop_ns`` (wall clock)."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    from eclips_common.qos import TOPIC_COMMAND
+    with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        connections = [c for c in reader.connections if c.topic == TOPIC_COMMAND]
+        return sum(1 for _, bag_ns, _ in reader.messages(connections=connections) if start_ns <= bag_ns <= stop_ns)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--timing", choices=("realtime", "lockstep"), default="realtime")
     parser.add_argument("--rate-hz", type=float, default=1000.0)
     parser.add_argument("--grid-size-px", type=int, default=64)
     parser.add_argument("--pixels-across", type=int, default=64)
@@ -133,10 +148,11 @@ def main(argv=None) -> int:
     py_spy = shutil.which("py-spy")
     if py_spy is None:
         parser.error("py-spy not found: install it with `./eclips exec pip install py-spy`")
-    duration_s = args.warmup_s + args.profile_s + 5.0
+    # A lockstep run goes as fast as it can: long enough for any speed, stopped once profiled.
+    duration_s = args.warmup_s + args.profile_s + 5.0 if args.timing == "realtime" else 3600.0
     with tempfile.TemporaryDirectory(prefix="profile_frame_") as tmp:
         run_dir = Path(tmp) / "run"
-        command = [sys.executable, "-m", "eclips_bringup.loop", "--timing", "realtime",
+        command = [sys.executable, "-m", "eclips_bringup.loop", "--timing", args.timing,
                    "--deployment", args.deployment, "--rate-hz", str(args.rate_hz),
                    "--grid-size-px", str(args.grid_size_px), "--pixels-across", str(args.pixels_across),
                    "--magnitude-v", str(args.magnitude_v), "--duration-s", str(duration_s),
@@ -152,12 +168,16 @@ def main(argv=None) -> int:
                 time.sleep(0.2)
             raw = Path(tmp) / "profile.txt"
             cpu_before_s = thread_cpu_s(pid)
+            window_ns = [time.time_ns()]
             spy = subprocess.run([py_spy, "record", "--pid", str(pid), "--duration", str(round(args.profile_s)),
                                   "--rate", str(args.sample_rate_hz), "--nonblocking", "--threads",
                                   "--format", "raw", "--output", str(raw)], capture_output=True, text=True)
             cpu_after_s = thread_cpu_s(pid)
+            window_ns.append(time.time_ns())
             if spy.returncode != 0 or not raw.exists():
                 raise RuntimeError(f"py-spy failed ({spy.returncode}): {spy.stderr.strip()[-1000:]}")
+            if args.timing == "lockstep":
+                loop.send_signal(signal.SIGINT)
             output, _ = loop.communicate(timeout=duration_s + 120.0)
         except BaseException:
             loop.send_signal(signal.SIGINT)
@@ -167,9 +187,12 @@ def main(argv=None) -> int:
         args.output.parent.mkdir(parents=True, exist_ok=True)
         raw_copy = args.output.with_suffix(".raw.txt")  # for flamegraph.pl or a second look
         shutil.copyfile(raw, raw_copy)
-    frames = args.rate_hz * round(args.profile_s)
+        frames = (args.rate_hz * round(args.profile_s) if args.timing == "realtime"
+                  else commands_received(run_dir / "bag", *window_ns))
+    if not frames:
+        raise RuntimeError(f"no frame in the profile window: {output[-2000:]}")
     to_ms = 1e3 / args.sample_rate_hz / frames
-    print(f"profile_frame: {args.deployment}, {args.rate_hz:g} Hz, grid {args.grid_size_px} px, WFS "
+    print(f"profile_frame: {args.deployment}, {args.timing}, {args.rate_hz:g} Hz, grid {args.grid_size_px} px, WFS "
           f"{args.pixels_across} px, M_V {args.magnitude_v:g}, recorder on; py-spy {args.sample_rate_hz} Hz "
           f"for {round(args.profile_s)} s ({frames:.0f} frames) after {args.warmup_s:g} s")
     result = {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},

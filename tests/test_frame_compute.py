@@ -172,6 +172,32 @@ def test_replay_scatters_the_synthesis_into_the_static_map(basis):
         np.testing.assert_array_equal(source.opd_m(k), ref)
 
 
+@pytest.mark.parametrize("exposure_s", [0.0, 0.01])
+def test_the_telescope_s_projection_on_a_basis_is_the_projection_of_its_map(basis, exposure_s):
+    mean_m = basis.mean_opd_m + 2e-9 * ~basis.mask
+    source = TelescopeSource(basis.coefficients_m, basis.modes_m, basis.mask, mean_m, 100.0, 100.0)
+    # Another basis of the same grid: its projection of the static map is not zero.
+    rng = np.random.default_rng(8)
+    other = PcaBasis(modes_m=np.where(basis.mask, rng.standard_normal((4,) + basis.mask.shape), 0.0),
+                     coefficients_m=np.zeros((50, 4)), variance_fraction=np.full(4, 0.25), rate_hz=100.0,
+                     basis_id="o", pupil_id="t", mask=basis.mask, mean_opd_m=np.zeros(basis.mask.shape),
+                     total_variance_m2=1e-18)
+    matrix, offset = source.projection_onto(other)
+    for k in (0, 17):
+        coefficients = source.coefficients(k, exposure_s)
+        expected = other.project(source.synthesise(coefficients), remove_mean=False)
+        np.testing.assert_allclose(coefficients @ matrix + offset, expected, rtol=0,
+                                   atol=1e-13 * np.abs(expected).max())
+    pixels = TelescopeSource(basis.coefficients_m @ basis.modes_m[:, basis.mask], None, basis.mask, mean_m,
+                             100.0, 100.0)
+    assert pixels.projection_onto(other) is None        # pixel series: nothing to save
+    small = make_luvoir_a_pupil(16).mask
+    coarse = PcaBasis(modes_m=np.where(small, 1.0, 0.0)[None], coefficients_m=np.zeros((50, 1)),
+                      variance_fraction=np.ones(1), rate_hz=100.0, basis_id="c", pupil_id="c", mask=small,
+                      mean_opd_m=np.zeros(small.shape), total_variance_m2=1e-18)
+    assert source.projection_onto(coarse) is None       # another grid
+
+
 def test_dm_opd_is_the_sum_of_fitted_modes(basis):
     mirror = DeformableMirror(make_luvoir_a_pupil(32), 16, stroke_m=1e-6)
     modal = ModalDm(mirror, basis.modes_m[:4])

@@ -170,6 +170,8 @@ def test_a_publisher_marks_its_send_before_its_direct_readers_work_and_uses_dds_
         returned_s = time.time()
     finally:
         intra.uninstall()
-    # The hop timings read sent_at_s: it must not include the reader's 20 ms.
+    # The hop timings read sent_at_s: it must not include the reader's 20 ms; the
+    # publisher's processing time leaves out direct_readers_s, which holds them.
     assert pub.sent_at_s <= entered_s[0] and returned_s - pub.sent_at_s >= 0.02
+    assert 0.02 <= pub.direct_readers_s <= returned_s - pub.sent_at_s
     assert node.dds.published == [data] * remote_readers

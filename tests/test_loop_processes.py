@@ -77,9 +77,13 @@ def test_loop_processes_start_and_stop_cleanly(small_run, stop, deployment, proc
     for name in processes:
         assert f"'{name}': 0" in output
     assert node_pids(domain_id) == {}
+    dm_line = next(line for line in output.splitlines() if line.startswith("dm "))
     if stop == "finished":
-        dm_line = next(line for line in output.splitlines() if line.startswith("dm "))
         assert dm_line.split()[2] == "200"
+    else:
+        # Lockstep, composed: the whole series is one chain of direct calls, run a frame an
+        # executor task, so the stop request ends it mid-series (60000 frames).
+        assert int(dm_line.split()[2]) < 60000, dm_line
 
 
 def test_realtime_100hz_for_20s_loses_no_frame_and_reports_late_ones(small_run):
@@ -155,3 +159,33 @@ def test_supervised_nodes_get_one_blas_thread_unless_the_caller_says_otherwise()
     assert Supervisor((), "params.yaml", {"ROS_DOMAIN_ID": "7"}).env == {
         "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "ROS_DOMAIN_ID": "7"}
     assert Supervisor((), "params.yaml", {"OPENBLAS_NUM_THREADS": "2"}).env["OPENBLAS_NUM_THREADS"] == "2"
+
+
+def test_the_wfs_takes_the_telescope_s_projection_on_its_own_basis_only_and_rejects_a_non_finite_one(
+        ros_context, small_run):
+    """The ground truth of a WFS frame: the projection the telescope sent, when it is on the WFS's basis."""
+    import numpy as np
+
+    nodes = {node.get_name(): node for node in compose(ros_context, str(small_run[1]))}
+    try:
+        telescope, wfs = nodes["telescope"], nodes["wfs"]
+        coefficients = telescope.coefficients_of(5)
+        opd_m = telescope.source.synthesise(coefficients)
+        sent_m = coefficients @ telescope.projection[0] + telescope.projection[1]
+        own_m = wfs.basis.project(opd_m, remove_mean=False)
+        np.testing.assert_allclose(sent_m, own_m, rtol=0, atol=1e-12 * np.abs(own_m).max())
+        frame = {"frame_index": 5, "basis_id": telescope.basis_id, "basis_coefficients_m": sent_m + 1e-9}
+        # Taken as sent (here deliberately off by 1 nm, to tell it from the WFS's own).
+        np.testing.assert_array_equal(wfs._disturbance_on_basis(frame, opd_m), sent_m + 1e-9)
+        for foreign in ({"basis_id": "another_basis"}, {"basis_coefficients_m": sent_m[:-1]},
+                        {"basis_coefficients_m": np.zeros(0)}):
+            np.testing.assert_array_equal(wfs._disturbance_on_basis({**frame, **foreign}, opd_m), own_m)
+        rejected = wfs.frames_rejected
+        bad = sent_m.copy()
+        bad[2] = np.nan
+        assert wfs._disturbance_on_basis({**frame, "basis_coefficients_m": bad}, opd_m) is None
+        assert wfs.frames_rejected == rejected + 1
+        assert "basis_coefficients_m" in wfs.last_message and "NaN" in wfs.last_message
+    finally:
+        for node in nodes.values():
+            node.destroy_node()

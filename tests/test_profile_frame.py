@@ -51,3 +51,21 @@ def test_raw_samples_are_counted_per_thread_and_stage(tmp_path):
 def test_the_cpu_of_this_processs_threads_is_read_by_thread_id():
     cpu = profile_frame.thread_cpu_s(os.getpid())
     assert os.getpid() in cpu and all(seconds >= 0 for seconds in cpu.values())
+
+
+def test_lockstep_frames_are_the_commands_the_recorder_received_in_the_window(tmp_path):
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    from eclips_common.qos import TOPIC_COMMAND
+    store = get_typestore(Stores.ROS2_JAZZY)
+    empty = store.serialize_cdr(store.types["std_msgs/msg/Empty"](), "std_msgs/msg/Empty")
+    with Writer(tmp_path / "bag", version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        command = writer.add_connection(TOPIC_COMMAND, "std_msgs/msg/Empty", typestore=store)
+        other = writer.add_connection("/eclips/status", "std_msgs/msg/Empty", typestore=store)
+        for t_ns in range(1000, 2000, 10):        # 100 commands, 10 ns apart
+            writer.write(command, t_ns, empty)
+            writer.write(other, t_ns, empty)       # not a frame
+    assert profile_frame.commands_received(tmp_path / "bag", 1200, 1490) == 30
+    assert profile_frame.commands_received(tmp_path / "bag", 0, 10**9) == 100
+    assert profile_frame.commands_received(tmp_path / "bag", 3000, 4000) == 0

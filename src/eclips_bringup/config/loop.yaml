@@ -8,7 +8,7 @@
 # (bag, basis, calibration, optimised controllers); pass --params-file to run a
 # file of your own instead.
 # How the loop's nodes share processes (eclips_bringup.nodes): composed (telescope, WFS,
-# RTC and DM in one process, intra-process DDS; the recorder apart), processes (one
+# RTC and DM in one process, direct calls between them; the recorder apart), processes (one
 # each), or groups: e.g. groups: ["telescope,wfs,dm", "rtc"]. Where they run
 # (eclips_bringup.hosts, docs/distributed.md): host_backend local (this machine) or netns
 # (a network namespace per host, root only), with hosts: ["bench=telescope,dm", "camera=wfs"].

@@ -4,9 +4,9 @@ A deployment says which loop nodes share a process (the section ``eclips_loop``
 of the run's parameter file):
 
 - ``composed``: telescope, WFS, RTC and DM in one process, each a ROS 2 node of
-  its own on one context (ROS 2 composition). In real time they hand each other
-  messages by direct calls (``eclips_common.intra``), in lockstep Fast DDS
-  delivers between them in the process, without a transport. The recorder runs
+  its own on one context (ROS 2 composition). They hand each other messages by
+  direct calls (``eclips_common.intra``): in real time on the process's
+  real-time thread, in lockstep one frame an executor task. The recorder runs
   in a process of its own.
 - ``processes``: one process per node.
 - ``groups``: the processes listed in ``groups``, e.g. ``["telescope,wfs,dm", "rtc"]``

@@ -164,6 +164,15 @@ class LoopNode(Node):
         except Exception as error:  # the node's own report; the thread goes on with the next action
             self._on_scheduled_error(error)
 
+    def post(self, action) -> None:
+        """Run ``action()`` as a new task of the node's executor, after the callbacks already due.
+
+        Under the process's lock when the process has an intra-process bus
+        (:mod:`.intra`), like the executor's other callbacks.
+        """
+        bus = intra.current()
+        self.executor.create_task(action if bus is None else bus.serialized(action))
+
     def create_timer(self, timer_period_sec, callback, *args, **kwargs):
         """rclpy's, run under the process's lock when the process has an intra-process bus (:mod:`.intra`)."""
         bus = intra.current()
@@ -193,8 +202,14 @@ class LoopNode(Node):
             self._scheduler.stop()
         return super().destroy_node()
 
-    def count_processed(self, frame_index: int, started_s: float) -> None:
-        busy_s = time.perf_counter() - started_s
+    def count_processed(self, frame_index: int, started_s: float, others_s: float = 0.0) -> None:
+        """Frame ``frame_index`` done; its callback started at ``started_s`` (perf_counter).
+
+        ``others_s``: time of that callback spent in other nodes' callbacks
+        (direct readers it ran, :attr:`WirePublisher.direct_readers_s`), not
+        counted in this node's processing time.
+        """
+        busy_s = time.perf_counter() - started_s - others_s
         self.frames_processed += 1
         self.last_frame_index = frame_index
         self._busy_total_s += busy_s
@@ -302,9 +317,9 @@ def run_nodes(node_classes, args=None) -> int:
 
     Several nodes in one process (a composed deployment) share one context, hence
     one DDS participant, one executor and one real-time thread, like the nodes of
-    a ROS 2 component container. In real time the messages between them go by
-    direct calls (:mod:`.intra`); in lockstep Fast DDS delivers them in the
-    process, without the transport. Either way one callback runs at a time.
+    a ROS 2 component container. The messages between them go by direct calls
+    (:mod:`.intra`), in real time on the real-time thread, in lockstep one frame
+    an executor task; one callback runs at a time.
 
     A :class:`ParameterError` at construction exits with status 2 and the message
     naming the parameter, before any topic is touched; so does a
@@ -344,7 +359,7 @@ def run_nodes(node_classes, args=None) -> int:
             nodes.append(node_class())
         except (ParameterError, ValueError) as exc:
             return refuse(str(exc))
-    direct = bus.seal(direct=len(nodes) > 1 and all(node.timing == "realtime" for node in nodes))
+    direct = bus.seal(direct=len(nodes) > 1)
     if direct:
         nodes[0].get_logger().info(f"delivered in the process, without DDS: {', '.join(direct)}")
     top = max(nodes, key=lambda node: node.realtime_priority)

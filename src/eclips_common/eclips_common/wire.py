@@ -213,6 +213,10 @@ class WirePublisher:
         Wall time [s] the last message was handed to its transport. A reader in
         the process is called from ``publish``, so the time ``publish`` returns
         would include the readers' work: hop timings use this one.
+    direct_readers_s : float
+        Time [s] the last publish spent running its direct readers' callbacks
+        (the frame's chain, when it was the outermost publish; a publish from
+        inside a callback only queues them): not the publisher's own work.
     """
 
     def __init__(self, node, msg_type, topic: str, qos, ack_window: int = 0, ack_timeout_s: float = 5.0,
@@ -230,6 +234,7 @@ class WirePublisher:
         self.on_ack_timeout = on_ack_timeout
         self.sent = 0
         self.sent_at_s = float("nan")
+        self.direct_readers_s = 0.0
 
     def publish(self, values: dict) -> bytes:
         data = self.codec.encode(values)
@@ -242,7 +247,9 @@ class WirePublisher:
         if self.bus is None or not self.bus.readers(self.topic):
             self.publisher.publish(data)
         else:
+            delivering_s = time.perf_counter()
             self.bus.deliver(self.topic, data)
+            self.direct_readers_s = time.perf_counter() - delivering_s
             # Readers delivered directly have no DDS subscription: any matched one is in another process.
             if self.publisher.get_subscription_count():
                 self.publisher.publish(data)

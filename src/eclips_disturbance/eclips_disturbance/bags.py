@@ -170,7 +170,8 @@ def write_opd_bag(path: str | Path, series: ModalSeries | np.ndarray, *,
                         frame_index=k, grid_size_px=grid_px, pixel_scale_m=float(pixel_scale_m),
                         pupil_id=pupil_id, basis_id=basis_id, exposure_start_s=t_ns * 1e-9,
                         exposure_s=0.0,
-                        opd_m=np.ascontiguousarray(frame, dtype=np.float64).ravel())
+                        opd_m=np.ascontiguousarray(frame, dtype=np.float64).ravel(),
+                        basis_coefficients_m=np.zeros(0))
                     writer.write(connection, t_ns, typestore.serialize_cdr(msg, OPD_MSGTYPE))
                 bar.update(stop - start)
             bar.close()

@@ -168,11 +168,39 @@ class TelescopeSource:
 
     def opd_m(self, k: int) -> np.ndarray:
         """Instantaneous OPD (n, n) [m] of loop frame ``k``."""
-        return self._synthesise(self._stream[self._index(k)])
+        return self.synthesise(self.coefficients(k))
 
     def exposure_averaged_opd_m(self, k: int, exposure_s: float) -> np.ndarray:
         """Mean OPD (n, n) [m] over the ``exposure_s`` (loop time) ending at frame ``k``."""
-        return self._synthesise(self._exposure_stream(exposure_s)[self._index(k)])
+        return self.synthesise(self.coefficients(k, exposure_s))
+
+    def coefficients(self, k: int, exposure_s: float = 0.0) -> np.ndarray:
+        """Synthesis coefficients (K,) of frame ``k``: instantaneous, or averaged over ``exposure_s`` > 0."""
+        stream = self._stream if exposure_s == 0 else self._exposure_stream(exposure_s)
+        return stream[self._index(k)]
+
+    def synthesise(self, coefficients: np.ndarray) -> np.ndarray:
+        """OPD map (n, n) [m] of synthesis coefficients (K,) (`coefficients`)."""
+        opd_m = np.array(self.mean_opd_m, dtype=float)
+        pixels_m = coefficients if self._synthesis is None else self._synthesis @ coefficients
+        opd_m.reshape(-1)[self._pixels] = self._mean_pixels_m + pixels_m
+        return opd_m
+
+    def projection_onto(self, basis: PcaBasis) -> tuple[np.ndarray, np.ndarray] | None:
+        """Matrix (K, Kb) and offset (Kb,) giving a frame's projection on ``basis`` from its coefficients.
+
+        ``coefficients @ matrix + offset`` is ``basis.project(synthesise(coefficients),
+        remove_mean=False)`` (to rounding), for a 40 x 40 product instead of a
+        projection of every pupil pixel. None where the series is not modal
+        (its coefficients are the pixels: no saving) or the basis is of another grid.
+        """
+        if self._synthesis is None or basis.mask.shape != self.mask.shape:
+            return None
+        maps_m = np.zeros((self._synthesis.shape[1], self.mask.size))
+        maps_m[:, self._pixels] = self._synthesis.T
+        matrix = basis.project(maps_m.reshape(-1, *self.mask.shape), remove_mean=False)
+        offset = basis.project(self.synthesise(np.zeros(self._synthesis.shape[1])), remove_mean=False)
+        return matrix, offset
 
     def true_coefficients_m(self, k: int) -> np.ndarray:
         """Coefficients (Kb,) of frame ``k`` on the basis [m rms]."""
@@ -195,12 +223,6 @@ class TelescopeSource:
         if j >= self._period_frames:
             raise IndexError(f"frame {k} is past the end of the series ({self.num_frames} frames)")
         return j
-
-    def _synthesise(self, coefficients: np.ndarray) -> np.ndarray:
-        opd_m = np.array(self.mean_opd_m, dtype=float)
-        pixels_m = coefficients if self._synthesis is None else self._synthesis @ coefficients
-        opd_m.reshape(-1)[self._pixels] = self._mean_pixels_m + pixels_m
-        return opd_m
 
     def _on_basis(self, coefficients: np.ndarray) -> np.ndarray:
         if self._to_basis is None:

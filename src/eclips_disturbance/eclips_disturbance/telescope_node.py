@@ -16,6 +16,9 @@ Timing:
   soon as the loop has answered frame k - 1 - ``lockstep_lookahead_frames`` (a
   DmSurface message carries the WFS frame it answers). The loop then runs as fast
   as the slowest node, and the published series does not depend on timing.
+  Where the DM states reach this node by direct calls (the whole loop in one
+  process, eclips_common.intra), a frame's answer arrives before its publish
+  returns: one frame is published per executor task, and the next is posted.
 
 Frame k covers the exposure window [k, k + 1) / rate_hz in lockstep, and the
 period that ended at the tick in real time; the stamp and ``exposure_start_s``
@@ -27,6 +30,7 @@ from __future__ import annotations
 
 import time
 
+from eclips_common import intra
 from eclips_common.node import LoopNode, run_node
 from eclips_common.params import (GRID_SIZE_PX, RATE_HZ, RECORD_DECIMATION, RECORDED, TIMING, Param,
                                   ParameterError, declare_parameters, load_file)
@@ -84,6 +88,8 @@ class TelescopeNode(LoopNode):
         self.record_pub = self.create_record_publisher(OpdFrame, TOPIC_RECORD_OPD, self.decimation,
                                                        self.p["recorded"])
         self.started = False
+        self.answers_direct = False
+        self._next_posted = False
         self.peer_states = {}
         self.create_subscription(LoopStatus, TOPIC_STATUS, self.on_status, STATUS_QOS)
         if self.p["timing"] == "lockstep":
@@ -119,13 +125,14 @@ class TelescopeNode(LoopNode):
             self.pixel_scale_m = LUVOIR_A_DIAMETER_M / source.mask.shape[0]
         self.basis_id = source.basis.basis_id if source.basis is not None else ""
         self.source = source
-        if p["exposure_average"]:
-            self.opd_of = lambda k: source.exposure_averaged_opd_m(k + 1, self.period_s)
-        else:
-            self.opd_of = lambda k: source.opd_m(k + 1)
+        exposure_s = self.period_s if p["exposure_average"] else 0.0
+        self.coefficients_of = lambda k: source.coefficients(k + 1, exposure_s)
+        # The WFS takes the frame's projection on the basis (its ground truth) from the
+        # message: a 40 x 40 product here instead of a projection of every pupil pixel there.
+        self.projection = None if source.basis is None else source.projection_onto(source.basis)
         # The first call filters the whole series (the exposure boxcar, ~0.1 s): done
         # now, not on frame 0, where it held the real-time loop 70 frames behind.
-        self.opd_of(0)
+        self.coefficients_of(0)
         self.get_logger().info(f"source {p['source']} ({self.basis_id or 'no basis'}), "
                                f"{p['rate_hz']} Hz, {p['timing']}")
 
@@ -142,17 +149,20 @@ class TelescopeNode(LoopNode):
         """Publish the frame whose exposure ends at ``exposure_end_s`` (simulated or wall clock)."""
         started = time.perf_counter()
         k = self.frame_index
-        opd_m = self.opd_of(k)
+        coefficients = self.coefficients_of(k)
+        opd_m = self.source.synthesise(coefficients)
+        projection_m = None if self.projection is None else coefficients @ self.projection[0] + self.projection[1]
         data = self.pub.publish({
             **stamp_fields(exposure_end_s), "frame_id": "pupil", "frame_index": k,
             "grid_size_px": opd_m.shape[0], "pixel_scale_m": self.pixel_scale_m, "pupil_id": self.pupil_id,
             "basis_id": self.basis_id, "exposure_start_s": exposure_end_s - self.period_s,
-            "exposure_s": self.period_s if self.p["exposure_average"] else 0.0, "opd_m": opd_m})
+            "exposure_s": self.period_s if self.p["exposure_average"] else 0.0, "opd_m": opd_m,
+            "basis_coefficients_m": projection_m})
         if self.record_pub is not None and k % self.decimation == 0:
             self.record_pub.publish_bytes(data)
         self.times.mark("exposure_end", k, exposure_end_s)
         self.times.mark("published", k, self.pub.sent_at_s)
-        self.count_processed(k, started)
+        self.count_processed(k, started, others_s=self.pub.direct_readers_s)
         self.frame_index += 1
 
     def tick(self) -> None:
@@ -178,6 +188,8 @@ class TelescopeNode(LoopNode):
             return
         self.timer.cancel()
         self.started = True
+        bus = intra.current()
+        self.answers_direct = bus is not None and bus.readers(TOPIC_DM_STATE) > 0
         if self.p["timing"] == "realtime":
             self.t0_s = time.time()
             self.call_at(self._exposure_end_s(self.frame_index), self.tick)
@@ -194,15 +206,37 @@ class TelescopeNode(LoopNode):
     def on_answer(self, state: dict) -> None:
         self.count_input(TOPIC_DM_STATE, state["state_index"])
         self.last_answered = max(self.last_answered, state["answers_frame_index"])
-        if self.started:
+        if not self.started:
+            return
+        if self.answers_direct:
+            self._post_next()
+        else:
             self.publish_allowed()
 
+    def _allowed(self) -> bool:
+        return (not self._finished()
+                and self.frame_index <= self.last_answered + 1 + self.p["lockstep_lookahead_frames"])
+
     def publish_allowed(self) -> None:
-        while (not self._finished()
-               and self.frame_index <= self.last_answered + 1 + self.p["lockstep_lookahead_frames"]):
+        while self._allowed():
             self.publish_frame((self.frame_index + 1) * self.period_s)
+            if self.answers_direct:
+                # The frame's whole chain, its answer included, ran inside that publish:
+                # one frame a task, or the series would run inside this one callback and
+                # the executor would never run its timers or see a stop request.
+                self._post_next()
+                break
         if self._finished() and self.state != "finished":
             self.finish()
+
+    def _post_next(self) -> None:
+        if not self._next_posted and self._allowed():
+            self._next_posted = True
+            self.post(self._publish_next)
+
+    def _publish_next(self) -> None:
+        self._next_posted = False
+        self.publish_allowed()
 
     def finish(self) -> None:
         """The series is over: say so at once (the RTC then stops watching for WFS frames)."""

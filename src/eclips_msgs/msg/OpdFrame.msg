@@ -9,3 +9,6 @@ string basis_id                   # control basis the series belongs to ("" if n
 float64 exposure_start_s          # start of the window this OPD represents [s]
 float64 exposure_s                # length of that window [s]; 0 = instantaneous sample
 float64[] opd_m                   # OPD [m], length grid_size_px^2
+float64[] basis_coefficients_m    # opd_m projected on basis_id's modes [m rms], static part kept (what
+                                  # PcaBasis.project(opd_m, remove_mean=False) gives), when the source
+                                  # knows it from its modal form; empty otherwise

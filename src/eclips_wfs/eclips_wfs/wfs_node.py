@@ -188,7 +188,9 @@ class WfsNode(LoopNode):
         result = self.exposure.expose(k, opd_m, start_s, end_s)
         truths = ((), ())
         if self.basis is not None:
-            disturbance_m = self.basis.project(opd_m, remove_mean=False)
+            disturbance_m = self._disturbance_on_basis(frame, opd_m)
+            if disturbance_m is None:
+                return
             truths = (disturbance_m, disturbance_m - self.dm_truths.mean_opd_m(start_s, end_s))
             self.dm_truths.discard_before(end_s)
         self.exposure.dm.discard_before(end_s)
@@ -204,6 +206,21 @@ class WfsNode(LoopNode):
         if self.record_pub is not None and k % self.decimation == 0:
             self.record_pub.publish_bytes(data)
         self.count_processed(k, started)
+
+
+    def _disturbance_on_basis(self, frame: dict, opd_m: np.ndarray) -> np.ndarray | None:
+        """The frame's OPD on the basis: the telescope's projection when it sent one on this basis, else its own.
+
+        None (the frame counted rejected) when the projection sent holds a NaN or infinity.
+        """
+        sent_m = frame["basis_coefficients_m"]
+        if frame["basis_id"] != self.basis.basis_id or sent_m.size != self.basis.num_modes:
+            return self.basis.project(opd_m, remove_mean=False)
+        try:
+            return from_float64_field(sent_m, (self.basis.num_modes,), name="OpdFrame.basis_coefficients_m")
+        except ValueError as exc:
+            self.count_rejected(f"OPD frame {frame['frame_index']}: {exc}", kind="values")
+            return None
 
 
 def main(args=None):
