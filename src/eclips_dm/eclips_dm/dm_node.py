@@ -119,8 +119,10 @@ class DmNode(LoopNode):
         shape = shape_of_command(self.driver.modal_dm, values_m)
         apply_s = self.driver.apply_time_s(cmd["exposure_end_s"])
         self.times.mark("due", answers, apply_s)
+        others_s = 0.0
         if self.p["timing"] == "lockstep":
             self.publish_state(cmd, shape, apply_s)
+            others_s = self.pub.direct_readers_s   # the WFS and telescope it ran, if it ran them
         else:
             # Never before a command that precedes it (a safe-state command is due at
             # once, the loop command before it 1.5 frames after its exposure).
@@ -129,7 +131,7 @@ class DmNode(LoopNode):
             self.call_at(apply_s, lambda: self.apply_now(apply_s, cmd, shape))
         # Safe-state commands answer no new frame: the frame accounting counts loop commands.
         if not cmd["safe_state"]:
-            self.count_processed(answers, started)
+            self.count_processed(answers, started, others_s=others_s)
 
     def _command_arrived(self, now_s: float) -> None:
         with self._watch_lock:

@@ -310,7 +310,8 @@ class RtcNode(LoopNode):
                 self.times.mark("published", k, self.cmd_pub.sent_at_s)
                 if self.learner is not None:
                     self.learner.frame(self.telemetry)
-        self.count_processed(k, started)
+        # Every branch published a command: its direct readers' work (the DM) is not the RTC's.
+        self.count_processed(k, started, others_s=self.cmd_pub.direct_readers_s)
 
     def _skip_stale(self, frame_index: int, age_s: float) -> None:
         """A frame too old to correct anything: no command, the DM holds.

@@ -205,7 +205,7 @@ class WfsNode(LoopNode):
         self.times.mark("published", k, self.image_pub.sent_at_s)
         if self.record_pub is not None and k % self.decimation == 0:
             self.record_pub.publish_bytes(data)
-        self.count_processed(k, started)
+        self.count_processed(k, started, others_s=self.image_pub.direct_readers_s)
 
 
     def _disturbance_on_basis(self, frame: dict, opd_m: np.ndarray) -> np.ndarray | None:
