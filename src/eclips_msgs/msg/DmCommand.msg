@@ -1,7 +1,7 @@
 # A command from the RTC to the deformable mirror, and the loop's record of the frame it answers:
 # the estimate it was computed from and the WFS frame's ground truth travel with it, so that one
 # small message a frame is all the recorder needs at full rate.
-std_msgs/Header header            # stamp: time the RTC issued the command
+std_msgs/Header header            # stamp: time the RTC issued the command (real time), or that of the frame answered (lockstep)
 uint64 answers_frame_index        # WFS frame this command was computed from (first after the header: the recorder
                                   # counts frames missing from the record by its jumps)
 uint64 frame_index                # command counter of the RTC

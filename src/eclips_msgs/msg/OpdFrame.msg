@@ -1,6 +1,6 @@
 # One optical path difference map of the telescope pupil (or of a DM, see DmSurface).
 # The map is row-major, grid_size_px x grid_size_px, zero outside the pupil.
-std_msgs/Header header            # stamp: centre of the exposure window (simulated or wall clock)
+std_msgs/Header header            # stamp: end of the exposure window (simulated or wall clock)
 uint64 frame_index                # loop frame counter, starts at 0, strictly increasing
 uint32 grid_size_px               # pixels across the square grid
 float64 pixel_scale_m             # pupil-plane size of one pixel [m]
