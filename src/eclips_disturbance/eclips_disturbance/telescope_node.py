@@ -125,8 +125,8 @@ class TelescopeNode(LoopNode):
             self.pixel_scale_m = LUVOIR_A_DIAMETER_M / source.mask.shape[0]
         self.basis_id = source.basis.basis_id if source.basis is not None else ""
         self.source = source
-        exposure_s = self.period_s if p["exposure_average"] else 0.0
-        self.coefficients_of = lambda k: source.coefficients(k + 1, exposure_s)
+        self.exposure_s = self.period_s if p["exposure_average"] else 0.0
+        self.coefficients_of = lambda k: source.coefficients(k + 1, self.exposure_s)
         # The WFS takes the frame's projection on the basis (its ground truth) from the
         # message: a 40 x 40 product here instead of a projection of every pupil pixel there.
         self.projection = None if source.basis is None else source.projection_onto(source.basis)
@@ -156,7 +156,7 @@ class TelescopeNode(LoopNode):
             **stamp_fields(exposure_end_s), "frame_id": "pupil", "frame_index": k,
             "grid_size_px": opd_m.shape[0], "pixel_scale_m": self.pixel_scale_m, "pupil_id": self.pupil_id,
             "basis_id": self.basis_id, "exposure_start_s": exposure_end_s - self.period_s,
-            "exposure_s": self.period_s if self.p["exposure_average"] else 0.0, "opd_m": opd_m,
+            "exposure_s": self.exposure_s, "opd_m": opd_m,
             "basis_coefficients_m": projection_m})
         if self.record_pub is not None and k % self.decimation == 0:
             self.record_pub.publish_bytes(data)

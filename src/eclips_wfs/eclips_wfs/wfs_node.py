@@ -183,14 +183,15 @@ class WfsNode(LoopNode):
         except ValueError as exc:
             self.count_rejected(f"OPD frame {k}: {exc}", kind="values")
             return
+        # Before the exposure: a frame whose projection is refused costs nothing more.
+        disturbance_m = None if self.basis is None else self._disturbance_on_basis(frame, opd_m)
+        if self.basis is not None and disturbance_m is None:
+            return
         start_s = frame["exposure_start_s"]
         end_s = start_s + (frame["exposure_s"] or self.period_s)
         result = self.exposure.expose(k, opd_m, start_s, end_s)
         truths = ((), ())
-        if self.basis is not None:
-            disturbance_m = self._disturbance_on_basis(frame, opd_m)
-            if disturbance_m is None:
-                return
+        if disturbance_m is not None:
             truths = (disturbance_m, disturbance_m - self.dm_truths.mean_opd_m(start_s, end_s))
             self.dm_truths.discard_before(end_s)
         self.exposure.dm.discard_before(end_s)
@@ -206,7 +207,6 @@ class WfsNode(LoopNode):
         if self.record_pub is not None and k % self.decimation == 0:
             self.record_pub.publish_bytes(data)
         self.count_processed(k, started, others_s=self.image_pub.direct_readers_s)
-
 
     def _disturbance_on_basis(self, frame: dict, opd_m: np.ndarray) -> np.ndarray | None:
         """The frame's OPD on the basis: the telescope's projection when it sent one on this basis, else its own.
