@@ -68,13 +68,17 @@ class Loop:
         _, fast = make_zwfs_pair(pupil, dot_diameter_lod=1.06)
         self.detector = ZwfsDetector(fast, pixels_across, read_noise_e=1.0)
         self.exposure = ExposureModel(self.detector, magnitude_v, self.period_s, SEED)
+        # The baseline's telescope synthesises in float64, as the old code did.
         if grid_size_px == 128:
-            self.source = TelescopeSource.from_bag(BAG, rate_hz)
+            self.source, self.source_float64 = (TelescopeSource.from_bag(BAG, rate_hz, synthesis_dtype=dtype)
+                                                for dtype in ("float32", "float64"))
             self.basis = PcaBasis.load(BAG / "basis.npz")
         else:
             series = generate_sample("B", duration_s=2.0, grid_size_px=grid_size_px)
             self.basis = pca(series, basis_id=sample_basis_id("B"))
-            self.source = TelescopeSource.from_series(series, rate_hz, basis=self.basis)
+            self.source, self.source_float64 = (
+                TelescopeSource.from_series(series, rate_hz, basis=self.basis, synthesis_dtype=dtype)
+                for dtype in ("float32", "float64"))
         mirror = DeformableMirror(make_luvoir_a_pupil(grid_size_px), 64, 1e-6)
         self.driver = DmDriver(ModalDm(mirror, self.basis.modes_m[:num_modes]), DELAY_FRAMES,
                                self.period_s)
@@ -104,7 +108,7 @@ class Baseline:
         basis = loop.basis
         weights = np.where(basis.mask, basis.modes_m, 0.0) / basis.mask.sum()
         self.projector = np.ascontiguousarray(weights.reshape(len(weights), -1).T)
-        source = loop.source
+        source = loop.source_float64
         self.synthesis = source._synthesis
         self.stream = source._exposure_stream(loop.period_s)
         self.reset()
@@ -115,7 +119,7 @@ class Baseline:
         self.dm_states = [np.zeros(self.loop.basis.mask.shape)]
 
     def telescope(self, k: int) -> np.ndarray:
-        source = self.loop.source
+        source = self.loop.source_float64
         opd_m = source.mean_opd_m.copy()
         opd_m[source.mask] += self.synthesis @ self.stream[source._index(k)]
         return opd_m

@@ -241,7 +241,8 @@ def test_replay_keeps_modal_psd(sample_b, rate_hz, band_hz):
 def test_replay_frames_and_exposure_average(sample_b):
     series, basis = sample_b
     fast = replay.TelescopeSource.from_series(series, 4000.0)
-    loop = replay.TelescopeSource.from_series(series, 1000.0, basis=basis)
+    # float64: the last check holds the affine map to the map's projection at float64 rounding.
+    loop = replay.TelescopeSource.from_series(series, 1000.0, basis=basis, synthesis_dtype="float64")
     # Frames on the series' own samples are the series frames.
     np.testing.assert_allclose(loop.opd_m(5), series.opd_m(2), atol=1e-3 * np.abs(series.opd_m(2)).max())
     # Boxcar over the last 2 ms vs the trapezoid over 4 kHz band-limited samples.
@@ -256,18 +257,19 @@ def test_replay_frames_and_exposure_average(sample_b):
 
 def test_replay_modes_offset_speed(sample_b):
     series, _ = sample_b
-    once = replay.TelescopeSource.from_series(series, 400.0, mode="once", offset_s=19.0)
+    once = replay.TelescopeSource.from_series(series, 400.0, mode="once", offset_s=19.0, synthesis_dtype="float64")
     assert once.num_frames == 400
     np.testing.assert_allclose(once.opd_m(0), series.opd_m(7600), atol=1e-20)
     with pytest.raises(IndexError):
         once.opd_m(400)
-    looped = replay.TelescopeSource.from_series(series, 400.0, offset_s=19.0)
+    looped = replay.TelescopeSource.from_series(series, 400.0, offset_s=19.0, synthesis_dtype="float64")
     np.testing.assert_allclose(looped.opd_m(400), series.opd_m(0), atol=1e-20)
     double = replay.TelescopeSource.from_series(series, 200.0, speed=2.0)
     assert double.series_time_s(3) == pytest.approx(0.03)
     for kwargs, word in [({"rate_hz": 0}, "rate_hz"), ({"rate_hz": 100, "speed": 0}, "speed"),
                          ({"rate_hz": 100, "mode": "bounce"}, "mode"),
-                         ({"rate_hz": 100, "offset_s": 25}, "offset_s")]:
+                         ({"rate_hz": 100, "offset_s": 25}, "offset_s"),
+                         ({"rate_hz": 100, "synthesis_dtype": "float16"}, "synthesis_dtype")]:
         with pytest.raises(ValueError, match=word):
             replay.TelescopeSource.from_series(series, **kwargs)
 
@@ -275,7 +277,7 @@ def test_replay_modes_offset_speed(sample_b):
 def test_replay_from_bag_modal_and_pixel(tmp_path, short_series):
     basis = pca.pca(short_series)
     path = bags.write_opd_bag(tmp_path / "b", short_series, basis=basis, msg_dir=MSG_DIR)
-    modal = replay.TelescopeSource.from_bag(path, 400.0)
+    modal = replay.TelescopeSource.from_bag(path, 400.0, synthesis_dtype="float64")
     np.testing.assert_allclose(modal.opd_m(3), short_series.opd_m(3), atol=1e-24)
     truncated = pca.pca(short_series, num_modes=5)
     path2 = bags.write_opd_bag(tmp_path / "b2", short_series, basis=truncated, msg_dir=MSG_DIR)

@@ -1,11 +1,14 @@
 """The optimised per-frame paths against the straightforward full-grid formulas."""
 
+import math
+
 import numpy as np
 import pytest
 
 from eclips_disturbance.pca import PcaBasis
 from eclips_disturbance.pupil import bin_image, make_luvoir_a_pupil
 from eclips_disturbance.replay import TelescopeSource
+from eclips_disturbance.synthetic import generate_sample
 from eclips_dm.dm import DeformableMirror, ModalDm
 from eclips_dm.state import opd_of_shape, shape_of_command
 from eclips_wfs.detector import GAUSSIAN_PHOTON_THRESHOLD_E, ZwfsDetector
@@ -163,19 +166,60 @@ def test_projection_on_mask_pixels_equals_full_grid(basis):
         basis.project(maps_m, num_modes=7)
 
 
-def test_replay_scatters_the_synthesis_into_the_static_map(basis):
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_replay_scatters_the_synthesis_into_the_static_map(basis, dtype):
     mean_m = basis.mean_opd_m + 2e-9 * ~basis.mask   # a static map also off the mask
-    source = TelescopeSource(basis.coefficients_m, basis.modes_m, basis.mask, mean_m, 100.0, 100.0)
+    source = TelescopeSource(basis.coefficients_m, basis.modes_m, basis.mask, mean_m, 100.0, 100.0,
+                             synthesis_dtype=dtype)
     for k in (0, 17):
         ref = mean_m.copy()
-        ref[basis.mask] += basis.modes_m[:, basis.mask].T @ basis.coefficients_m[k]
-        np.testing.assert_array_equal(source.opd_m(k), ref)
+        ref[basis.mask] += basis.modes_m[:, basis.mask].T.astype(dtype) @ basis.coefficients_m[k].astype(dtype)
+        opd_m = source.opd_m(k)
+        assert opd_m.dtype == np.float64
+        np.testing.assert_array_equal(opd_m, ref)
 
 
+def _synthesis_rounding_bound_m(modes_m, mask, coefficients, dtype):
+    """Per-pixel bound of a rounded synthesis: gamma_(K+2) sum_i |s_i c_i| (Higham, Thm 3.1),
+    plus the float64 addition of the static map."""
+    u = np.finfo(dtype).eps / 2
+    n = modes_m.shape[0] + 2
+    gamma = n * u / (1 - n * u)
+    terms_m = np.abs(modes_m[:, mask]).T @ np.abs(coefficients)
+    return gamma * terms_m
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_a_float32_synthesis_keeps_every_frame_within_the_rounding_bound(dtype):
+    """Every frame of a sample B series, instantaneous and exposure-averaged, against the
+    float64 sum of the float64 terms computed exactly enough (long double is not portable:
+    math.fsum per pixel on a subset of frames)."""
+    series = generate_sample("B", duration_s=0.5, grid_size_px=32)
+    source = TelescopeSource.from_series(series, 1000.0, synthesis_dtype=dtype)
+    mask = series.pupil.mask
+    modes_m = series.modes_m
+    pixels = np.flatnonzero(mask)
+    worst = 0.0
+    for k in range(0, source.num_frames or 500, 25):
+        for exposure_s in (0.0, 1e-3):
+            c = source.coefficients(k, exposure_s)
+            frame_m = source.synthesise(c).reshape(-1)[pixels]
+            exact_m = np.array([math.fsum(modes_m.reshape(len(c), -1)[:, p] * c) for p in pixels])
+            error_m = np.abs(frame_m - exact_m)
+            # Last term: the float64 rounding of the exact value itself.
+            bound_m = _synthesis_rounding_bound_m(modes_m, mask, c, dtype) + np.spacing(np.abs(exact_m))
+            assert np.all(error_m <= bound_m), (k, exposure_s, (error_m / bound_m).max())
+            worst = max(worst, float((error_m / np.abs(exact_m).max()).max()))
+    # The bound is not vacuous: float32 frames do differ from float64 ones, float64 ones barely.
+    assert (worst > 1e-9) if dtype == "float32" else (worst < 1e-14)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
 @pytest.mark.parametrize("exposure_s", [0.0, 0.01])
-def test_the_telescope_s_projection_on_a_basis_is_the_projection_of_its_map(basis, exposure_s):
+def test_the_telescope_s_projection_on_a_basis_is_the_projection_of_its_map(basis, exposure_s, dtype):
     mean_m = basis.mean_opd_m + 2e-9 * ~basis.mask
-    source = TelescopeSource(basis.coefficients_m, basis.modes_m, basis.mask, mean_m, 100.0, 100.0)
+    source = TelescopeSource(basis.coefficients_m, basis.modes_m, basis.mask, mean_m, 100.0, 100.0,
+                             synthesis_dtype=dtype)
     # Another basis of the same grid: its projection of the static map is not zero.
     rng = np.random.default_rng(8)
     other = PcaBasis(modes_m=np.where(basis.mask, rng.standard_normal((4,) + basis.mask.shape), 0.0),
@@ -186,8 +230,15 @@ def test_the_telescope_s_projection_on_a_basis_is_the_projection_of_its_map(basi
     for k in (0, 17):
         coefficients = source.coefficients(k, exposure_s)
         expected = other.project(source.synthesise(coefficients), remove_mean=False)
-        np.testing.assert_allclose(coefficients @ matrix + offset, expected, rtol=0,
-                                   atol=1e-13 * np.abs(expected).max())
+        # The map's rounding, through the projection's weights, plus float64 rounding of the products.
+        rounding_m = np.zeros(basis.mask.shape)
+        rounding_m[basis.mask] = _synthesis_rounding_bound_m(basis.modes_m, basis.mask, coefficients, dtype)
+        abs_modes = PcaBasis(modes_m=np.abs(other.modes_m), coefficients_m=other.coefficients_m,
+                             variance_fraction=other.variance_fraction, rate_hz=100.0, basis_id="a",
+                             pupil_id="t", mask=other.mask, mean_opd_m=other.mean_opd_m,
+                             total_variance_m2=1e-18)
+        tolerance_m = abs_modes.project(rounding_m, remove_mean=False) + 1e-13 * np.abs(expected).max()
+        assert np.all(np.abs(coefficients @ matrix + offset - expected) <= tolerance_m)
     pixels = TelescopeSource(basis.coefficients_m @ basis.modes_m[:, basis.mask], None, basis.mask, mean_m,
                              100.0, 100.0)
     assert pixels.projection_onto(other) is None        # pixel series: nothing to save

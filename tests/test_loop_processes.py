@@ -173,7 +173,10 @@ def test_the_wfs_takes_the_telescope_s_projection_on_its_own_basis_only_and_reje
         opd_m = telescope.source.synthesise(coefficients)
         sent_m = coefficients @ telescope.projection[0] + telescope.projection[1]
         own_m = wfs.basis.project(opd_m, remove_mean=False)
-        np.testing.assert_allclose(sent_m, own_m, rtol=0, atol=1e-12 * np.abs(own_m).max())
+        # Equal to the float32 synthesis's rounding, gamma_(K+2) of the terms (eclips_disturbance.replay);
+        # another basis would differ by the coefficients themselves.
+        gamma = (len(coefficients) + 2) * np.finfo(np.float32).eps / 2
+        np.testing.assert_allclose(sent_m, own_m, rtol=0, atol=gamma * np.abs(own_m).max())
         frame = {"frame_index": 5, "basis_id": telescope.basis_id, "basis_coefficients_m": sent_m + 1e-9}
         # Taken as sent (here deliberately off by 1 nm, to tell it from the WFS's own).
         np.testing.assert_array_equal(wfs._disturbance_on_basis(frame, opd_m), sent_m + 1e-9)

@@ -25,6 +25,18 @@ construction); the boxcar is applied on that periodic extension in both modes,
 so the first exposure of a ``"once"`` replay starting at 0 takes its earlier
 part from the series end. The start offset is rounded to the nearest sample of
 the loop stream.
+
+A modal frame is one product of the (pupil pixels x K) synthesis matrix with
+the frame's K coefficients. In a running loop that matrix is read from memory,
+not cache, every frame (3.6 MB in float64 for 40 modes on the 128 px grid:
+0.44 ms of the composed lockstep frame, ``benchmarks/profile_frame.py``), so by
+default it is held and multiplied in float32 (``synthesis_dtype``), half the
+bytes. The static map is added in float64. Each pixel's rounding is then below
+gamma_(K+2) * sum_i |s_i c_i| (gamma_n = n u / (1 - n u), u = 2^-24: the
+standard bound of a rounded dot product with rounded inputs), 2.5e-6 of the
+sum of the pixel's terms for 40 modes; ``tests/test_frame_compute.py`` holds
+every frame of a series to it. What a float32 frame does to the WFS image and
+the truths, against float64, ``benchmarks/bench_frame_compute.py`` prints.
 """
 from __future__ import annotations
 
@@ -40,6 +52,7 @@ from .pca import PcaBasis
 from .synthetic import ModalSeries
 
 MODES = ("loop", "once")
+SYNTHESIS_DTYPES = ("float32", "float64")
 # A basis reproduces the bag's frames when it leaves out less than this share.
 _COMPLETE_BASIS_RESIDUAL = 1e-12
 # FIR half length per unit of max(up, down): 4x resample_poly's default, so
@@ -77,19 +90,25 @@ class TelescopeSource:
         Basis of the true modal coefficients.
     to_basis : (ndarray (K, Kb), ndarray (Kb,)), optional
         Affine map from synthesis coefficients to ``basis`` coefficients.
+    synthesis_dtype : {"float32", "float64"}
+        Arithmetic of the modal synthesis (see the module's notes); frames are
+        float64 either way.
     """
 
     def __init__(self, coefficients: np.ndarray, synthesis_m: np.ndarray | None,
                  mask: np.ndarray, mean_opd_m: np.ndarray, series_rate_hz: float,
                  rate_hz: float, mode: str = "loop", offset_s: float = 0.0, speed: float = 1.0,
                  basis: PcaBasis | None = None,
-                 to_basis: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+                 to_basis: tuple[np.ndarray, np.ndarray] | None = None,
+                 synthesis_dtype: str = "float32") -> None:
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         if not speed > 0:
             raise ValueError(f"speed must be > 0, got {speed}")
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if synthesis_dtype not in SYNTHESIS_DTYPES:
+            raise ValueError(f"synthesis_dtype must be one of {SYNTHESIS_DTYPES}, got {synthesis_dtype!r}")
         duration_s = coefficients.shape[0] / series_rate_hz
         if not 0 <= offset_s < duration_s:
             raise ValueError(f"offset_s must be in [0, {duration_s}) s, got {offset_s}")
@@ -103,7 +122,7 @@ class TelescopeSource:
         self._coefficients = coefficients
         # (P, K) over the mask pixels, contiguous: one gemv per frame.
         self._synthesis = (None if synthesis_m is None
-                           else np.ascontiguousarray(synthesis_m[:, mask].T))
+                           else np.ascontiguousarray(synthesis_m[:, mask].T, dtype=synthesis_dtype))
         # Integer indices of the mask and its pixels of the static map: a frame is
         # one scatter of (mean + synthesis) into a copy of the map, 5x faster than
         # boolean-mask indexing.
@@ -121,18 +140,19 @@ class TelescopeSource:
 
     @classmethod
     def from_series(cls, series: ModalSeries, rate_hz: float, *, basis: PcaBasis | None = None,
-                    mode: str = "loop", offset_s: float = 0.0, speed: float = 1.0) -> "TelescopeSource":
+                    mode: str = "loop", offset_s: float = 0.0, speed: float = 1.0,
+                    synthesis_dtype: str = "float32") -> "TelescopeSource":
         """Replay a `ModalSeries`; true coefficients are on ``basis`` if given."""
         mask = series.pupil.mask
         to_basis = None
         if basis is not None:
             to_basis = _affine_to_basis(series.modes_m[:, mask], basis)
         return cls(series.coefficients_m, series.modes_m, mask, np.zeros(mask.shape),
-                   series.rate_hz, rate_hz, mode, offset_s, speed, basis, to_basis)
+                   series.rate_hz, rate_hz, mode, offset_s, speed, basis, to_basis, synthesis_dtype)
 
     @classmethod
     def from_bag(cls, path: str | Path, rate_hz: float, *, mode: str = "loop",
-                 offset_s: float = 0.0, speed: float = 1.0) -> "TelescopeSource":
+                 offset_s: float = 0.0, speed: float = 1.0, synthesis_dtype: str = "float32") -> "TelescopeSource":
         """Replay a bag written by `bags.write_opd_bag`.
 
         When the bag's basis is complete and holds the coefficients of every
@@ -145,7 +165,7 @@ class TelescopeSource:
                 and basis.coefficients_m.shape[0] == num_frames):
             return cls(basis.coefficients_m, basis.modes_m, basis.mask, basis.mean_opd_m,
                        basis.rate_hz, rate_hz, mode, offset_s, speed, basis,
-                       (np.eye(basis.num_modes), np.zeros(basis.num_modes)))
+                       (np.eye(basis.num_modes), np.zeros(basis.num_modes)), synthesis_dtype)
         stamps_ns, cube = bags.read_opd_cube(path)
         if num_frames < 2:
             raise ValueError(f"bag {path} holds {num_frames} frames; replay needs at least 2")
@@ -182,7 +202,8 @@ class TelescopeSource:
     def synthesise(self, coefficients: np.ndarray) -> np.ndarray:
         """OPD map (n, n) [m] of synthesis coefficients (K,) (`coefficients`)."""
         opd_m = np.array(self.mean_opd_m, dtype=float)
-        pixels_m = coefficients if self._synthesis is None else self._synthesis @ coefficients
+        pixels_m = (coefficients if self._synthesis is None
+                    else self._synthesis @ np.asarray(coefficients, dtype=self._synthesis.dtype))
         opd_m.reshape(-1)[self._pixels] = self._mean_pixels_m + pixels_m
         return opd_m
 

@@ -41,7 +41,7 @@ from eclips_msgs.msg import DmState, LoopStatus, OpdFrame
 
 from .pca import pca
 from .pupil import LUVOIR_A_DIAMETER_M
-from .replay import MODES, TelescopeSource
+from .replay import MODES, SYNTHESIS_DTYPES, TelescopeSource
 from .synthetic import DEFAULT_KNEE_HZ, SAMPLE_NAMES, generate_sample
 
 # The nodes whose outputs must be connected before frame 0 (wait_for_loop).
@@ -67,6 +67,10 @@ PARAMS = [
     Param("offset_s", 0.0, "series time of loop frame 0 [s]", min_value=0.0),
     Param("speed", 1.0, "series seconds per loop second", min_value=1e-3, max_value=1e3),
     Param("exposure_average", True, "publish the OPD averaged over each frame's exposure"),
+    Param("synthesis_dtype", "float32", "arithmetic of a modal frame's synthesis: float32 reads half the "
+          "bytes a frame, each pixel within 2.5e-6 of the sum of its terms' magnitudes "
+          "(eclips_disturbance.replay); float64 for frames exact to float64 rounding",
+          choices=SYNTHESIS_DTYPES),
     Param("max_frames", 0, "stop publishing after this many frames (0: never)", min_value=0),
     Param("wait_for_loop", True, "before frame 0, wait until WFS, RTC and DM report their outputs connected"),
     RECORD_DECIMATION,
@@ -116,11 +120,13 @@ class TelescopeNode(LoopNode):
             # so a calibration made for other settings is not taken for this basis.
             basis = pca(series)
             source = TelescopeSource.from_series(series, p["rate_hz"], basis=basis, mode=p["replay_mode"],
-                                                 offset_s=p["offset_s"], speed=p["speed"])
+                                                 offset_s=p["offset_s"], speed=p["speed"],
+                                                 synthesis_dtype=p["synthesis_dtype"])
             self.pupil_id, self.pixel_scale_m = series.pupil.pupil_id, series.pupil.pixel_scale_m
         else:
             source = load_file(self.get_name(), "bag_path", p["bag_path"], lambda path: TelescopeSource.from_bag(
-                path, p["rate_hz"], mode=p["replay_mode"], offset_s=p["offset_s"], speed=p["speed"]))
+                path, p["rate_hz"], mode=p["replay_mode"], offset_s=p["offset_s"], speed=p["speed"],
+                synthesis_dtype=p["synthesis_dtype"]))
             self.pupil_id = source.basis.pupil_id if source.basis is not None else ""
             self.pixel_scale_m = LUVOIR_A_DIAMETER_M / source.mask.shape[0]
         self.basis_id = source.basis.basis_id if source.basis is not None else ""
