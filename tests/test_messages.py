@@ -140,3 +140,25 @@ def test_wire_arrays_are_views_of_the_received_bytes_and_fields_are_checked():
         codec.decode(data[:-9])
     with pytest.raises(ValueError, match="not little-endian CDR"):
         codec.decode(b"\x00\x00" + data[2:])
+
+
+def test_the_codec_benchmark_fills_every_loop_message_as_rclpy_reads_it(capsys):
+    """benchmarks/bench_codec.py: its messages are valid loop messages, and it prints every type and way."""
+    import importlib.util
+    from pathlib import Path
+
+    from rclpy.serialization import deserialize_message
+
+    from eclips_common.wire import WireCodec
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_codec.py"
+    spec = importlib.util.spec_from_file_location("bench_codec", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    for msg_type, values in bench.loop_values().items():
+        message = deserialize_message(WireCodec(msg_type).encode(values), msg_type)
+        assert message.header.frame_id == "pupil" and message.basis_id == "sample_b_pca"
+    assert bench.main(["--repeats", "1", "--number", "2"]) == 0
+    rows = capsys.readouterr().out.splitlines()
+    assert rows[1].split() == ["message", "encode", "decode", "rclpy", "serialize", "rclpy", "deserialize"]
+    assert [row.split()[0] for row in rows[2:]] == ["OpdFrame", "WfsFrame", "DmCommand", "DmState", "sum"]
+    assert all(float(value) > 0 for row in rows[2:] for value in row.split()[1:])
