@@ -109,7 +109,7 @@ class Baseline:
         weights = np.where(basis.mask, basis.modes_m, 0.0) / basis.mask.sum()
         self.projector = np.ascontiguousarray(weights.reshape(len(weights), -1).T)
         source = loop.source_float64
-        self.synthesis = source._synthesis
+        self.synthesis = source.synthesis_matrix
         self.stream = source._exposure_stream(loop.period_s)
         self.reset()
 

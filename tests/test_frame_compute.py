@@ -7,7 +7,7 @@ import pytest
 
 from eclips_disturbance.pca import PcaBasis
 from eclips_disturbance.pupil import bin_image, make_luvoir_a_pupil
-from eclips_disturbance.replay import TelescopeSource
+from eclips_disturbance.replay import TelescopeSource, synthesis_rounding_bound_m
 from eclips_disturbance.synthetic import generate_sample
 from eclips_dm.dm import DeformableMirror, ModalDm
 from eclips_dm.state import opd_of_shape, shape_of_command
@@ -179,16 +179,6 @@ def test_replay_scatters_the_synthesis_into_the_static_map(basis, dtype):
         np.testing.assert_array_equal(opd_m, ref)
 
 
-def _synthesis_rounding_bound_m(modes_m, mask, coefficients, dtype):
-    """Per-pixel bound of a rounded synthesis: gamma_(K+2) sum_i |s_i c_i| (Higham, Thm 3.1),
-    plus the float64 addition of the static map."""
-    u = np.finfo(dtype).eps / 2
-    n = modes_m.shape[0] + 2
-    gamma = n * u / (1 - n * u)
-    terms_m = np.abs(modes_m[:, mask]).T @ np.abs(coefficients)
-    return gamma * terms_m
-
-
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_a_float32_synthesis_keeps_every_frame_within_the_rounding_bound(dtype):
     """Every frame of a sample B series, instantaneous and exposure-averaged, against the
@@ -207,7 +197,7 @@ def test_a_float32_synthesis_keeps_every_frame_within_the_rounding_bound(dtype):
             exact_m = np.array([math.fsum(modes_m.reshape(len(c), -1)[:, p] * c) for p in pixels])
             error_m = np.abs(frame_m - exact_m)
             # Last term: the float64 rounding of the exact value itself.
-            bound_m = _synthesis_rounding_bound_m(modes_m, mask, c, dtype) + np.spacing(np.abs(exact_m))
+            bound_m = synthesis_rounding_bound_m(modes_m[:, mask].T, c, dtype) + np.spacing(np.abs(exact_m))
             assert np.all(error_m <= bound_m), (k, exposure_s, (error_m / bound_m).max())
             worst = max(worst, float((error_m / np.abs(exact_m).max()).max()))
     # The bound is not vacuous: float32 frames do differ from float64 ones, float64 ones barely.
@@ -232,7 +222,7 @@ def test_the_telescope_s_projection_on_a_basis_is_the_projection_of_its_map(basi
         expected = other.project(source.synthesise(coefficients), remove_mean=False)
         # The map's rounding, through the projection's weights, plus float64 rounding of the products.
         rounding_m = np.zeros(basis.mask.shape)
-        rounding_m[basis.mask] = _synthesis_rounding_bound_m(basis.modes_m, basis.mask, coefficients, dtype)
+        rounding_m[basis.mask] = synthesis_rounding_bound_m(basis.modes_m[:, basis.mask].T, coefficients, dtype)
         abs_modes = PcaBasis(modes_m=np.abs(other.modes_m), coefficients_m=other.coefficients_m,
                              variance_fraction=other.variance_fraction, rate_hz=100.0, basis_id="a",
                              pupil_id="t", mask=other.mask, mean_opd_m=other.mean_opd_m,
@@ -263,3 +253,31 @@ def test_dm_opd_is_the_sum_of_fitted_modes(basis):
     shape = shape_of_command(modal, big_m)
     assert shape.clipped == np.count_nonzero(np.abs(actuators_m) > 1e-6) > 0
     np.testing.assert_array_equal(opd_of_shape(modal, shape.modal_m, shape.actuators_m), mirror.opd_m(actuators_m))
+
+
+def test_the_precision_benchmark_measures_a_modal_bag_and_refuses_a_pixel_one(tmp_path, capsys):
+    """benchmarks/bench_synthesis_precision.py on small bags written here."""
+    import importlib.util
+    from pathlib import Path
+
+    from eclips_disturbance import bags, pca
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("bench_synthesis_precision",
+                                                  root / "benchmarks" / "bench_synthesis_precision.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    series = generate_sample("B", duration_s=0.05, grid_size_px=32)
+    msg_dir = root / "src" / "eclips_msgs" / "msg"
+    modal = bags.write_opd_bag(tmp_path / "modal", series, basis=pca.pca(series), msg_dir=msg_dir)
+    assert bench.main(["--bag", str(modal), "--frame-step", "7", "--repeats", "1", "--number", "1"]) == 0
+    out = capsys.readouterr().out
+    of_bound = float(out.split(" of its bound")[0].rsplit(", ", 1)[1])
+    assert 0 < of_bound <= 1, out
+    assert [line.split()[0] for line in out.splitlines()[-2:]] == ["float32", "float64"]
+    pixel = bags.write_opd_bag(tmp_path / "pixel", series, basis=pca.pca(series, num_modes=5), msg_dir=msg_dir)
+    with pytest.raises(SystemExit) as refused:
+        bench.main(["--bag", str(pixel)])
+    assert refused.value.code == 2 and "not a modal bag" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        bench.main(["--bag", str(modal), "--frame-step", "0"])

@@ -181,3 +181,11 @@ def test_pixels_across_not_among_its_choices_is_refused_by_name(tmp_path):
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2, result.stderr
     assert "parameter 'pixels_across' is 48, must be one of 8, 16, 32, 64, 128" in result.stderr
+
+
+def test_a_synthesis_dtype_not_among_its_choices_is_refused_by_name(tmp_path):
+    params = _params(tmp_path, {"telescope": {"ros__parameters": {"synthesis_dtype": "float16"}}})
+    result = subprocess.run([executable_path("eclips_disturbance", "telescope_node"), "--ros-args",
+                             "--params-file", params], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2, result.stderr
+    assert "parameter 'synthesis_dtype' is 'float16', must be one of float32, float64" in result.stderr

@@ -32,11 +32,11 @@ not cache, every frame (3.6 MB in float64 for 40 modes on the 128 px grid:
 0.44 ms of the composed lockstep frame, ``benchmarks/profile_frame.py``), so by
 default it is held and multiplied in float32 (``synthesis_dtype``), half the
 bytes. The static map is added in float64. Each pixel's rounding is then below
-gamma_(K+2) * sum_i |s_i c_i| (gamma_n = n u / (1 - n u), u = 2^-24: the
-standard bound of a rounded dot product with rounded inputs), 2.5e-6 of the
-sum of the pixel's terms for 40 modes; ``tests/test_frame_compute.py`` holds
-every frame of a series to it. What a float32 frame does to the WFS image and
-the truths, against float64, ``benchmarks/bench_frame_compute.py`` prints.
+gamma_(K+2) * sum_i |s_i c_i| (`synthesis_rounding_bound_m`; u = 2^-24),
+2.5e-6 of the sum of the pixel's terms for 40 modes; ``tests/test_frame_compute.py``
+holds frames of a series to it. ``benchmarks/bench_synthesis_precision.py``
+measures the error and the time of both, ``benchmarks/bench_frame_compute.py``
+what float32 frames do to the WFS images and the truths.
 """
 from __future__ import annotations
 
@@ -59,6 +59,32 @@ _COMPLETE_BASIS_RESIDUAL = 1e-12
 # the passband stays flat (< 1 %) to about 90 % of the lower Nyquist frequency.
 _FIR_HALF_LENGTH = 40
 _FIR_KAISER_BETA = 8.0
+
+
+def synthesis_rounding_bound_m(synthesis_m: np.ndarray, coefficients: np.ndarray, dtype: str) -> np.ndarray:
+    """Bound on each pixel's rounding error when a frame is synthesised in ``dtype``.
+
+    gamma_(K+2) sum_i |s_i c_i| with gamma_n = n u / (1 - n u) and u the unit
+    roundoff of ``dtype``: a dot product of K terms rounded in ``dtype`` from
+    inputs rounded to it (Higham, Accuracy and Stability of Numerical
+    Algorithms, 2nd ed., section 3.1). The float64 addition of the static map
+    adds at most one float64 rounding of the result.
+
+    Parameters
+    ----------
+    synthesis_m : ndarray, shape (P, K)
+        Mode maps over the pixels, as `TelescopeSource.synthesis_matrix`.
+    coefficients : ndarray, shape (K,)
+    dtype : {"float32", "float64"}
+
+    Returns
+    -------
+    ndarray, shape (P,)
+        Bound [m] for each pixel.
+    """
+    u = np.finfo(dtype).eps / 2
+    n = len(coefficients) + 2
+    return n * u / (1 - n * u) * (np.abs(synthesis_m) @ np.abs(coefficients))
 
 
 class TelescopeSource:
@@ -176,6 +202,16 @@ class TelescopeSource:
         to_basis = None if basis is None else _affine_to_basis(None, basis)
         return cls(pixels, None, mask, np.zeros(mask.shape), series_rate_hz, rate_hz,
                    mode, offset_s, speed, basis, to_basis)
+
+    @property
+    def synthesis_matrix(self) -> np.ndarray | None:
+        """Mode maps over the mask pixels (P, K), in ``synthesis_dtype``; None for a pixel series."""
+        return self._synthesis
+
+    @property
+    def period_frames(self) -> int:
+        """Loop frames in one period of the series."""
+        return self._period_frames
 
     @property
     def num_frames(self) -> int | None:
