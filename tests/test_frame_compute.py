@@ -196,12 +196,19 @@ def test_a_float32_synthesis_keeps_every_frame_within_the_rounding_bound(dtype):
             frame_m = source.synthesise(c).reshape(-1)[pixels]
             exact_m = np.array([math.fsum(modes_m.reshape(len(c), -1)[:, p] * c) for p in pixels])
             error_m = np.abs(frame_m - exact_m)
+            rounding_m = synthesis_rounding_bound_m(modes_m[:, mask].T, c, dtype)
             # Last term: the float64 rounding of the exact value itself.
-            bound_m = synthesis_rounding_bound_m(modes_m[:, mask].T, c, dtype) + np.spacing(np.abs(exact_m))
+            bound_m = rounding_m + np.spacing(np.abs(exact_m))
             assert np.all(error_m <= bound_m), (k, exposure_s, (error_m / bound_m).max())
             worst = max(worst, float((error_m / np.abs(exact_m).max()).max()))
+            # The source's worst case covers every frame's bound (its matrix is the rounded one: 1e-6).
+            assert rounding_m.max() <= source.synthesis_rounding_m * (1 + 1e-6)
     # The bound is not vacuous: float32 frames do differ from float64 ones, float64 ones barely.
     assert (worst > 1e-9) if dtype == "float32" else (worst < 1e-14)
+    # The scale the node holds the bound against: the rms of the frames less the static map.
+    frames_m = np.stack([source.synthesise(source.coefficients(k)).reshape(-1)[pixels]
+                         for k in range(source.period_frames)])
+    np.testing.assert_allclose(source.dynamic_rms_m, np.sqrt(np.mean(frames_m ** 2)), rtol=1e-5)
 
 
 @pytest.mark.parametrize("dtype", ["float32", "float64"])

@@ -119,6 +119,16 @@ class TelescopeSource:
     synthesis_dtype : {"float32", "float64"}
         Arithmetic of the modal synthesis (see the module's notes); frames are
         float64 either way.
+
+    Attributes
+    ----------
+    synthesis_rounding_m : float
+        `synthesis_rounding_bound_m` of the worst pixel with every mode at its
+        largest magnitude in the series and its loop stream [m]: what the
+        rounding can reach (0 for a pixel series).
+    dynamic_rms_m : float
+        rms over the pupil and the loop stream of the OPD less its static map [m]
+        (0 for a pixel series), the scale to hold ``synthesis_rounding_m`` against.
     """
 
     def __init__(self, coefficients: np.ndarray, synthesis_m: np.ndarray | None,
@@ -162,6 +172,15 @@ class TelescopeSource:
         self._period_frames = coefficients.shape[0] * self._up // self._down
         self._start = int(round(offset_s * self.rate_hz / self.speed))
         self._stream = self._resample(coefficients, anti_alias=True)
+        self.synthesis_rounding_m = 0.0
+        self.dynamic_rms_m = 0.0
+        if self._synthesis is not None:
+            largest = np.maximum(np.abs(coefficients).max(axis=0), np.abs(self._stream).max(axis=0))
+            self.synthesis_rounding_m = float(synthesis_rounding_bound_m(self._synthesis, largest,
+                                                                         synthesis_dtype).max())
+            # rms over the pupil and the loop stream of the OPD less its static map: c^T (S^T S / P) c.
+            gram = self._synthesis.T.astype(float) @ self._synthesis.astype(float) / self._synthesis.shape[0]
+            self.dynamic_rms_m = math.sqrt(float(np.mean(np.sum((self._stream @ gram) * self._stream, axis=1))))
         self._exposure_streams: dict[float, np.ndarray] = {}
 
     @classmethod

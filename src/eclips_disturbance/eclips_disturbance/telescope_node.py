@@ -141,6 +141,11 @@ class TelescopeNode(LoopNode):
         self.coefficients_of(0)
         self.get_logger().info(f"source {p['source']} ({self.basis_id or 'no basis'}), "
                                f"{p['rate_hz']} Hz, {p['timing']}")
+        if source.synthesis_matrix is not None and source.dynamic_rms_m > 0:
+            self.get_logger().info(
+                f"{p['synthesis_dtype']} synthesis: a pixel's rounding stays below "
+                f"{source.synthesis_rounding_m:.1e} m, {source.synthesis_rounding_m / source.dynamic_rms_m:.1e} "
+                f"of the series' rms OPD ({source.dynamic_rms_m:.2e} m)")
 
     def _finished(self) -> bool:
         p = self.p
