@@ -48,8 +48,9 @@ telescope:
     bag_path: ""
     replay_mode: loop
     exposure_average: true     # publish the OPD averaged over each exposure (H_WFS)
-    # float32: half the bytes read a frame; each pixel within 2.5e-6 of the sum of its
-    # terms' magnitudes (1.8e-17 m at most on sample B). float64: exact to float64 rounding.
+    # float32: half the bytes read a frame; each pixel within 2.5e-6 of the sum of its terms'
+    # magnitudes (on sample B 1.85e-17 m at most, benchmarks/bench_synthesis_precision.py).
+    # float64: exact to float64 rounding.
     synthesis_dtype: float32
     max_frames: 0              # 0: run until stopped
 wfs:
