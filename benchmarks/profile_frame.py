@@ -52,6 +52,7 @@ STAGES = (
     ("DM: command to shape", ("shape_of_command",)),
     ("messages: encode", ("WireCodec.encode",)),
     ("messages: decode", ("WireCodec.decode",)),
+    ("messages: values for readers in the process (checks, array copies)", ("WireCodec.normalize",)),
     ("messages: array checks (size, finite)", ("from_float64_field",)),
     ("messages: DDS publish (recorder, other processes)", ("Publisher.publish",)),
     ("messages: DDS matched-reader count", ("Publisher.get_subscription_count",)),

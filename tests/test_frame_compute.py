@@ -212,6 +212,36 @@ def test_a_float32_synthesis_keeps_every_frame_within_the_rounding_bound(dtype):
 
 
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
+@pytest.mark.parametrize("mode", ["loop", "once"])
+def test_frames_synthesised_in_blocks_are_within_the_bound_and_do_not_depend_on_the_order(dtype, mode):
+    series = generate_sample("B", duration_s=0.1, grid_size_px=32)
+    one = TelescopeSource.from_series(series, 1000.0, mode=mode, synthesis_dtype=dtype)
+    block = TelescopeSource.from_series(series, 1000.0, mode=mode, synthesis_dtype=dtype, synthesis_block_frames=7)
+    # once: 100 frames, the last block of 2; loop: past the period, where the blocks wrap.
+    frames = range(one.num_frames or 150)
+    pixels = np.flatnonzero(series.pupil.mask)
+    for exposure_s in (0.0, 1e-3):
+        in_order = [block.frame_opd_m(k, exposure_s) for k in frames]
+        for k in np.random.default_rng(2).permutation(len(frames)):
+            np.testing.assert_array_equal(block.frame_opd_m(k, exposure_s), in_order[k])
+            block.frame_opd_m(k, 1e-3 - exposure_s)   # the other stream's block in between
+        for k in frames:
+            # Each is within the bound of the exact sum, so the two are within twice of it.
+            bound_m = synthesis_rounding_bound_m(block.synthesis_matrix, one.coefficients(k, exposure_s), dtype)
+            got_m = in_order[k].reshape(-1)[pixels]
+            np.testing.assert_array_less(np.abs(got_m - one.frame_opd_m(k, exposure_s).reshape(-1)[pixels]),
+                                         2 * bound_m + np.spacing(np.abs(got_m)))
+    np.testing.assert_array_equal(block.opd_m(9), block.frame_opd_m(9))
+    np.testing.assert_array_equal(block.exposure_averaged_opd_m(9, 1e-3), block.frame_opd_m(9, 1e-3))
+    if mode == "once":
+        with pytest.raises(IndexError, match="past the end"):
+            block.frame_opd_m(one.num_frames)
+    for bad in (0, -3, 2.5, "4"):
+        with pytest.raises(ValueError, match="synthesis_block_frames"):
+            TelescopeSource.from_series(series, 1000.0, synthesis_block_frames=bad)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
 @pytest.mark.parametrize("exposure_s", [0.0, 0.01])
 def test_the_telescope_s_projection_on_a_basis_is_the_projection_of_its_map(basis, exposure_s, dtype):
     mean_m = basis.mean_opd_m + 2e-9 * ~basis.mask
@@ -277,11 +307,16 @@ def test_the_precision_benchmark_measures_a_modal_bag_and_refuses_a_pixel_one(tm
     series = generate_sample("B", duration_s=0.05, grid_size_px=32)
     msg_dir = root / "src" / "eclips_msgs" / "msg"
     modal = bags.write_opd_bag(tmp_path / "modal", series, basis=pca.pca(series), msg_dir=msg_dir)
-    assert bench.main(["--bag", str(modal), "--frame-step", "7", "--repeats", "1", "--number", "1"]) == 0
+    assert bench.main(["--bag", str(modal), "--frame-step", "7", "--repeats", "1", "--number", "8",
+                       "--block-frames", "4"]) == 0
     out = capsys.readouterr().out
-    of_bound = float(out.split(" of its bound")[0].rsplit(", ", 1)[1])
-    assert 0 < of_bound <= 1, out
-    assert [line.split()[0] for line in out.splitlines()[-2:]] == ["float32", "float64"]
+    errors = [line for line in out.splitlines() if " of its bound" in line]
+    assert [line.split(" against")[0] for line in errors] == ["float32", "float32, blocks of 4"], out
+    for line in errors:
+        of_bound = float(line.split(" of its bound")[0].rsplit(", ", 1)[1])
+        assert 0 < of_bound <= 1, out
+    assert [line.rsplit(None, 2)[0] for line in out.splitlines()[-3:]] == ["float64", "float32",
+                                                                           "float32, blocks of 4"]
     pixel = bags.write_opd_bag(tmp_path / "pixel", series, basis=pca.pca(series, num_modes=5), msg_dir=msg_dir)
     with pytest.raises(SystemExit) as refused:
         bench.main(["--bag", str(pixel)])

@@ -160,18 +160,26 @@ def test_a_publisher_marks_its_send_before_its_direct_readers_work_and_uses_dds_
         pub = WirePublisher(node, DmCommand, "/rtc/command", QoSProfile(depth=10))
         entered_s = []
 
-        def slow_reader(data):
+        def slow_reader(message):
             entered_s.append(time.time())
+            got.append(message)
             time.sleep(0.02)
 
+        got = []
+        record = WirePublisher(FakeRosNode(1), DmCommand, "/record/x", QoSProfile(depth=10))
         bus.subscribe("/rtc/command", slow_reader)
         bus.seal(direct=True)
-        data = pub.publish({"frame_index": 7})
+        pub.publish({"frame_index": 7})
         returned_s = time.time()
+        sent_at_s, direct_readers_s = pub.sent_at_s, pub.direct_readers_s
+        pub.publish({"frame_index": 8}, also=record)
     finally:
         intra.uninstall()
     # The hop timings read sent_at_s: it must not include the reader's 20 ms; the
     # publisher's processing time leaves out direct_readers_s, which holds them.
-    assert pub.sent_at_s <= entered_s[0] and returned_s - pub.sent_at_s >= 0.02
-    assert 0.02 <= pub.direct_readers_s <= returned_s - pub.sent_at_s
-    assert node.dds.published == [data] * remote_readers
+    assert sent_at_s <= entered_s[0] and returned_s - sent_at_s >= 0.02
+    assert 0.02 <= direct_readers_s <= returned_s - sent_at_s
+    # The reader in the process is handed values, not bytes; bytes are made only for DDS and the record.
+    assert [message["frame_index"] for message in got] == [7, 8]
+    assert node.dds.published == [pub.codec.encode({"frame_index": k}) for k in (7, 8)][:2 * remote_readers]
+    assert record.publisher.published == [pub.codec.encode({"frame_index": 8})]

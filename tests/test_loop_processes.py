@@ -170,7 +170,7 @@ def test_the_wfs_takes_the_telescope_s_projection_on_its_own_basis_only_and_reje
     try:
         telescope, wfs = nodes["telescope"], nodes["wfs"]
         coefficients = telescope.coefficients_of(5)
-        opd_m = telescope.source.synthesise(coefficients)
+        opd_m = telescope.source.frame_opd_m(6, telescope.exposure_s)   # the map frame 5 publishes
         sent_m = coefficients @ telescope.projection[0] + telescope.projection[1]
         own_m = wfs.basis.project(opd_m, remove_mean=False)
         # Equal to the float32 synthesis's rounding, gamma_(K+2) of the terms (eclips_disturbance.replay);

@@ -142,6 +142,62 @@ def test_wire_arrays_are_views_of_the_received_bytes_and_fields_are_checked():
         codec.decode(b"\x00\x00" + data[2:])
 
 
+def _same_values(a: dict, b: dict) -> None:
+    """Equal field by field, with the same Python types and, for arrays, dtype and bytes (NaN, -0.0)."""
+    assert a.keys() == b.keys()
+    for name in a:
+        assert type(a[name]) is type(b[name]), name
+        if isinstance(a[name], np.ndarray):
+            assert a[name].dtype == b[name].dtype and a[name].tobytes() == b[name].tobytes(), name
+            assert not a[name].flags.writeable and not b[name].flags.writeable, name
+        else:
+            assert a[name] == b[name], name
+
+
+@pytest.mark.parametrize("msg_type", [t for t in TYPES if t is not m.LoopStatus])
+def test_normalized_values_are_what_the_bytes_decode_to_and_encode_to_the_same_bytes(msg_type):
+    """What a reader in the publisher's process is handed, against what one in another process decodes."""
+    from rclpy.serialization import serialize_message
+
+    from eclips_common.wire import WireCodec
+    codec = WireCodec(msg_type)
+    full = codec.decode(serialize_message(sample(msg_type)))
+    rng = np.random.default_rng(3)
+    # Given as a publisher gives them: ints for doubles, numpy scalars, 2-D and float32 arrays,
+    # lists, NaN and -0.0, and missing fields.
+    loose = {}
+    for name, kind in codec.fields:
+        if kind == "double":
+            loose[name] = 3
+        elif kind.startswith("uint") or kind.startswith("int"):
+            loose[name] = np.int64(5)
+        elif kind == "sequence<double>":
+            loose[name] = np.array([[np.nan, -0.0], [1e-300, 2.5]], dtype=np.float32 if len(loose) % 2 else float)
+    loose.pop(next(iter(loose)))
+    for values in (full, loose, {}, {name: rng.normal(size=3).tolist() for name, kind in codec.fields
+                                     if kind == "sequence<double>"}):
+        normalized = codec.normalize(values)
+        _same_values(normalized, codec.decode(codec.encode(values)))
+        assert codec.encode(normalized) == codec.encode(values)
+
+
+def test_normalized_arrays_are_copies_and_bad_values_are_refused_as_encode_refuses_them():
+    from eclips_common.wire import WireCodec
+    codec = WireCodec(m.WfsFrame)
+    image = np.arange(16.0).reshape(4, 4)
+    values = {"frame_index": 7, "image_e": image}
+    normalized = codec.normalize(values)
+    image[0, 0] = 99.0                      # the publisher reuses its buffer: the reader's copy stays
+    assert normalized["image_e"][0] == 0.0 and not normalized["image_e"].flags.writeable
+    for bad, problem in [({"frame_idx": 7}, "no field"), ({"frame_index": -1}, "frame_index"),
+                         ({"frame_index": 2 ** 70}, "frame_index"), ({"basis_id": 3}, "basis_id"),
+                         ({"basis_id": "\ud800"}, "basis_id"), ({"image_e": ["a", "b"]}, "image_e"),
+                         ({"exposure_s": "1 ms"}, "exposure_s")]:
+        for operation in (codec.normalize, codec.encode):
+            with pytest.raises(ValueError, match=problem):
+                operation(bad)
+
+
 def test_the_codec_benchmark_fills_every_loop_message_as_rclpy_reads_it(capsys):
     """benchmarks/bench_codec.py: its messages are valid loop messages, and it prints every type and way."""
     import importlib.util

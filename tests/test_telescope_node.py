@@ -48,7 +48,8 @@ def test_lockstep_replays_every_frame_of_the_bag_as_the_loop_answers(ros_context
     # recorded: frame 0 waits for the recorder's subscription too.
     node = telescope(ros_context, small_bag, timing="lockstep", lockstep_lookahead_frames=0, wait_for_loop=False,
                      record_decimation=7, recorded=True)
-    expected = TelescopeSource.from_bag(small_bag, RATE_HZ, mode="once")
+    expected = TelescopeSource.from_bag(small_bag, RATE_HZ, mode="once",
+                                        synthesis_block_frames=node.p["synthesis_block_frames"])
     assert spin_until([node, probe], lambda: node.state == "finished", timeout_s=60)
     spin_until([node, probe], lambda: False, timeout_s=0.3)
     assert [f.frame_index for f in frames] == list(range(expected.num_frames - 1))

@@ -52,6 +52,9 @@ telescope:
     # magnitudes (on sample B 1.85e-17 m at most, benchmarks/bench_synthesis_precision.py).
     # float64: exact to float64 rounding.
     synthesis_dtype: float32
+    # Modal frames synthesised together in one matrix-matrix product: the synthesis matrix
+    # is read once per block, not once a frame; 1 = each frame on its own.
+    synthesis_block_frames: 16
     max_frames: 0              # 0: run until stopped
 wfs:
   ros__parameters:

@@ -9,8 +9,11 @@ loop under 300 Hz.
 
 An :class:`IntraProcessBus` does what rclcpp's intra-process manager does for
 C++ components: a publisher of a topic that nodes of its own process read
-calls their callbacks itself, with the same bytes a DDS reader would take, and
-DDS carries the message only to readers in other processes (the recorder).
+calls their callbacks itself, and DDS carries the message only to readers in
+other processes (the recorder). The bus hands on whatever the publisher gives
+it: the loop's publishers give the field values a DDS reader would decode
+(:meth:`eclips_common.wire.WireCodec.normalize`), so that nothing is encoded or
+decoded between the nodes of a process.
 So a frame runs from the telescope's tick to the DM's command on the one
 real-time thread.
 
@@ -55,10 +58,10 @@ class IntraProcessBus:
 
     def __init__(self):
         self.lock = threading.RLock()
-        self._subscribers: dict[str, list[Callable[[bytes], None]]] = {}
+        self._subscribers: dict[str, list[Callable[[object], None]]] = {}
         self._dds_subscriptions: dict[str, list[tuple[object, object]]] = {}
         self._advertised: set[str] = set()
-        self._direct: dict[str, tuple[Callable[[bytes], None], ...]] = {}
+        self._direct: dict[str, tuple[Callable[[object], None], ...]] = {}
         self._sealed = False
         self._thread = threading.local()
 
@@ -67,8 +70,8 @@ class IntraProcessBus:
         self._refuse_if_sealed(topic)
         self._advertised.add(topic)
 
-    def subscribe(self, topic: str, take: Callable[[bytes], None], node=None, dds_subscription=None) -> None:
-        """A node of this process reads ``topic`` with ``take(data)``.
+    def subscribe(self, topic: str, take: Callable[[object], None], node=None, dds_subscription=None) -> None:
+        """A node of this process reads ``topic`` with ``take(message)``.
 
         ``dds_subscription`` (of ``node``) is destroyed at :meth:`seal` when the
         topic is delivered directly, so that no message reaches ``take`` twice.
@@ -95,8 +98,8 @@ class IntraProcessBus:
         """How many readers in the process ``topic`` is delivered to directly."""
         return len(self._direct.get(topic, ()))
 
-    def deliver(self, topic: str, data: bytes) -> None:
-        """Hand ``data`` to every direct reader of ``topic``: now, or after the callback running on this thread.
+    def deliver(self, topic: str, data) -> None:
+        """Hand the message ``data`` to every direct reader of ``topic``: now, or after the callback running on this thread.
 
         An exception from a reader empties this thread's queue (the frame's chain
         is broken) and propagates to the outermost publisher.

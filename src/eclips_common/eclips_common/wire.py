@@ -15,6 +15,14 @@ of that header, strings as a uint32 length (with the terminating NUL) and the
 bytes, sequences as a uint32 count and the elements. The test suite checks the
 bytes against ``rclpy.serialization.serialize_message`` for every loop type.
 
+A reader in the publisher's own process (:mod:`.intra`) is handed the field
+values themselves, as :meth:`WireCodec.normalize` makes them: what decoding the
+bytes would give (every field, each number as the CDR round trip leaves it,
+arrays as read-only copies), without encoding or decoding. The bytes are made
+only for a reader in another process (DDS) or a record topic, from those same
+values. ``tests/test_messages.py`` holds ``normalize`` to ``decode(encode())``
+for every loop type, and ``tests/test_deployments.py`` the bags of the two ways.
+
 Field names are flattened: the top-level ``header`` gives ``stamp_sec``,
 ``stamp_nanosec`` and ``frame_id``; other nested fields join their path with
 ``_``.
@@ -103,9 +111,7 @@ class WireCodec:
         ValueError
             If a value does not fit its field (unknown name, wrong type or range).
         """
-        unknown = set(values) - {name for name, _ in self.fields}
-        if unknown:
-            raise ValueError(f"{self.msg_type.__name__}: no field(s) {sorted(unknown)}")
+        self._refuse_unknown(values)
         parts = [_ENCAPSULATION]
         offset = 0  # counted from the end of the encapsulation header, as CDR aligns
         for kind, name, packer, align, default in self._plan:
@@ -118,12 +124,12 @@ class WireCodec:
                     raise ValueError(f"{self.msg_type.__name__}.{name} = {value!r}: {exc}") from exc
                 offset += pad + align
             elif kind == _STRING:
-                text = value.encode("utf8")
+                text = self._utf8(name, value)
                 pad = -offset % 4
                 parts.append(b"\0" * pad + _U32.pack(len(text) + 1) + text + b"\0")
                 offset += pad + 4 + len(text) + 1
             else:
-                array = np.ascontiguousarray(np.zeros(0) if value is None else value, dtype=packer).reshape(-1)
+                array = self._array(name, value, packer)
                 pad = -offset % 4
                 parts.append(b"\0" * pad + _U32.pack(array.size))
                 offset += pad + 4
@@ -134,6 +140,58 @@ class WireCodec:
                     parts.append(memoryview(array).cast("B"))
                     offset += pad + array.nbytes
         return b"".join(parts)
+
+    def normalize(self, values: dict) -> dict:
+        """The field values ``decode(encode(values))`` gives, without making the bytes.
+
+        Numbers go through their CDR type (ranges checked, ``float`` fields
+        rounded to float32), missing fields take their defaults, sequences
+        become read-only contiguous arrays of their type that share no memory
+        with ``values``. ``encode`` of the result gives the bytes of ``values``.
+
+        Raises
+        ------
+        ValueError
+            Where ``encode`` would.
+        """
+        self._refuse_unknown(values)
+        message = {}
+        for kind, name, packer, _, default in self._plan:
+            value = values.get(name, default)
+            if kind == _PRIMITIVE:
+                try:
+                    message[name] = packer.unpack(packer.pack(value))[0]
+                except struct.error as exc:
+                    raise ValueError(f"{self.msg_type.__name__}.{name} = {value!r}: {exc}") from exc
+            elif kind == _STRING:
+                self._utf8(name, value)
+                message[name] = value
+            else:
+                array = self._array(name, value, packer)
+                if isinstance(value, np.ndarray) and np.may_share_memory(array, value):
+                    array = array.copy()
+                array.flags.writeable = False
+                message[name] = array
+        return message
+
+    def _refuse_unknown(self, values: dict) -> None:
+        unknown = set(values) - {name for name, _ in self.fields}
+        if unknown:
+            raise ValueError(f"{self.msg_type.__name__}: no field(s) {sorted(unknown)}")
+
+    def _utf8(self, name: str, value) -> bytes:
+        if not isinstance(value, str):
+            raise ValueError(f"{self.msg_type.__name__}.{name} = {value!r}: a string field takes str")
+        try:
+            return value.encode("utf8")
+        except UnicodeEncodeError as exc:
+            raise ValueError(f"{self.msg_type.__name__}.{name}: {exc}") from exc
+
+    def _array(self, name: str, value, dtype: np.dtype) -> np.ndarray:
+        try:
+            return np.ascontiguousarray(np.zeros(0) if value is None else value, dtype=dtype).reshape(-1)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{self.msg_type.__name__}.{name}: not a sequence of {dtype.name} ({exc})") from exc
 
     def decode(self, data) -> dict:
         """Field values of CDR bytes: numbers, strings, and read-only array views of ``data``.
@@ -183,10 +241,13 @@ def stamp_fields(time_s: float) -> dict:
 
 
 class WirePublisher:
-    """A publisher of pre-encoded messages: ``publish(values)`` encodes once and returns the bytes.
+    """A publisher of the loop's messages: ``publish(values)`` hands them to every reader.
 
-    The bytes can go to a second publisher of the same type as they are
-    (:meth:`publish_bytes`), e.g. one frame in N to a recorder topic.
+    Readers in the process (:mod:`.intra`) get the values as
+    :meth:`WireCodec.normalize` makes them; readers in other processes get CDR
+    bytes by DDS, encoded once. The same bytes can go to a second publisher of
+    the same type (``publish(values, also=record_publisher)``), e.g. one frame
+    in N to a recorder topic; with neither, no bytes are made.
 
     Parameters
     ----------
@@ -236,23 +297,41 @@ class WirePublisher:
         self.sent_at_s = float("nan")
         self.direct_readers_s = 0.0
 
-    def publish(self, values: dict) -> bytes:
-        data = self.codec.encode(values)
-        self.publish_bytes(data)
-        return data
+    def publish(self, values: dict, also: "WirePublisher | None" = None) -> None:
+        """Send a message of fields ``values`` to this topic's readers, and its bytes to ``also`` if given.
 
-    def publish_bytes(self, data: bytes) -> None:
-        """Send ``data``: directly to the readers in this process (:mod:`.intra`), by DDS to the others."""
+        Raises
+        ------
+        ValueError
+            If a value does not fit its field (:meth:`WireCodec.encode`); nothing is sent.
+        """
         self.sent_at_s = time.time()
         if self.bus is None or not self.bus.readers(self.topic):
+            data = self.codec.encode(values)
             self.publisher.publish(data)
         else:
+            message = self.codec.normalize(values)
             delivering_s = time.perf_counter()
-            self.bus.deliver(self.topic, data)
+            self.bus.deliver(self.topic, message)
             self.direct_readers_s = time.perf_counter() - delivering_s
             # Readers delivered directly have no DDS subscription: any matched one is in another process.
-            if self.publisher.get_subscription_count():
+            remote = self.publisher.get_subscription_count()
+            data = self.codec.encode(message) if remote or also is not None else None
+            if remote:
                 self.publisher.publish(data)
+        self._sent()
+        if also is not None:
+            also.publish_bytes(data)
+
+    def publish_bytes(self, data: bytes) -> None:
+        """Send CDR bytes of this topic's type by DDS (a record topic: no reader in the process)."""
+        self.sent_at_s = time.time()
+        if self.bus is not None and self.bus.readers(self.topic):
+            raise RuntimeError(f"{self.topic}: read in this process; publish its values instead")
+        self.publisher.publish(data)
+        self._sent()
+
+    def _sent(self) -> None:
         self.sent += 1
         if self.ack_window and self.sent % self.ack_window == 0 and \
                 not self.publisher.wait_for_all_acked(self.ack_timeout) and self.on_ack_timeout is not None:
@@ -271,7 +350,8 @@ def create_wire_subscription(node, msg_type, topic: str, callback, qos, on_error
     A message that does not decode goes to ``on_error(message)`` (the node counts
     it rejected) instead of raising in the executor. In a process with an
     intra-process bus the callback may also be called directly by a publisher of
-    the process (:mod:`.intra`).
+    the process (:mod:`.intra`), with the publisher's normalized values (a dict
+    of its own: the reader may keep or change it).
     """
     codec = WireCodec(msg_type)
 
@@ -288,6 +368,6 @@ def create_wire_subscription(node, msg_type, topic: str, callback, qos, on_error
     subscription = node.create_subscription(msg_type, topic, take, qos, raw=True)
     bus = intra.current()
     if bus is not None:
-        bus.subscribe(topic, take, node, subscription)
+        bus.subscribe(topic, lambda message: callback(dict(message)), node, subscription)
     return subscription
 

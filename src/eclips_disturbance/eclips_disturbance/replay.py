@@ -37,6 +37,16 @@ gamma_(K+2) * sum_i |s_i c_i| (`synthesis_rounding_bound_m`; u = 2^-24),
 holds frames of a series to it. ``benchmarks/bench_synthesis_precision.py``
 measures the error and the time of both, ``benchmarks/bench_frame_compute.py``
 what float32 frames do to the WFS images and the truths.
+
+Even in float32 a matrix-vector product per frame reads the whole matrix for
+2 K flops a pixel, and in a running loop it comes from memory. With
+``synthesis_block_frames`` B > 1 a frame's map comes from a block of B
+consecutive frames synthesised in one matrix-matrix product (frames
+``B j .. B j + B - 1``, whichever of them is asked for first), so the matrix
+is read once per B frames. A frame's value then depends only on its block,
+not on the order frames are asked for; it may differ from the one-frame
+product in the last bits (both are within the bound above).
+``benchmarks/bench_synthesis_precision.py`` times both.
 """
 from __future__ import annotations
 
@@ -119,6 +129,9 @@ class TelescopeSource:
     synthesis_dtype : {"float32", "float64"}
         Arithmetic of the modal synthesis (see the module's notes); frames are
         float64 either way.
+    synthesis_block_frames : int
+        Frames of a modal series synthesised together by `opd_m` and
+        `exposure_averaged_opd_m` (see the module's notes); 1: each on its own.
 
     Attributes
     ----------
@@ -136,7 +149,7 @@ class TelescopeSource:
                  rate_hz: float, mode: str = "loop", offset_s: float = 0.0, speed: float = 1.0,
                  basis: PcaBasis | None = None,
                  to_basis: tuple[np.ndarray, np.ndarray] | None = None,
-                 synthesis_dtype: str = "float32") -> None:
+                 synthesis_dtype: str = "float32", synthesis_block_frames: int = 1) -> None:
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         if not speed > 0:
@@ -145,6 +158,8 @@ class TelescopeSource:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         if synthesis_dtype not in SYNTHESIS_DTYPES:
             raise ValueError(f"synthesis_dtype must be one of {SYNTHESIS_DTYPES}, got {synthesis_dtype!r}")
+        if not (isinstance(synthesis_block_frames, (int, np.integer)) and synthesis_block_frames >= 1):
+            raise ValueError(f"synthesis_block_frames must be an integer >= 1, got {synthesis_block_frames!r}")
         duration_s = coefficients.shape[0] / series_rate_hz
         if not 0 <= offset_s < duration_s:
             raise ValueError(f"offset_s must be in [0, {duration_s}) s, got {offset_s}")
@@ -182,22 +197,28 @@ class TelescopeSource:
             gram = self._synthesis.T.astype(float) @ self._synthesis.astype(float) / self._synthesis.shape[0]
             self.dynamic_rms_m = math.sqrt(float(np.mean(np.sum((self._stream @ gram) * self._stream, axis=1))))
         self._exposure_streams: dict[float, np.ndarray] = {}
+        self.synthesis_block_frames = int(synthesis_block_frames)
+        # (exposure_s, first frame) of the block held, and its (B, P) pixels before the static map.
+        self._block_key: tuple[float, int] | None = None
+        self._block_pixels_m = np.empty((0, 0))
 
     @classmethod
     def from_series(cls, series: ModalSeries, rate_hz: float, *, basis: PcaBasis | None = None,
                     mode: str = "loop", offset_s: float = 0.0, speed: float = 1.0,
-                    synthesis_dtype: str = "float32") -> "TelescopeSource":
+                    synthesis_dtype: str = "float32", synthesis_block_frames: int = 1) -> "TelescopeSource":
         """Replay a `ModalSeries`; true coefficients are on ``basis`` if given."""
         mask = series.pupil.mask
         to_basis = None
         if basis is not None:
             to_basis = _affine_to_basis(series.modes_m[:, mask], basis)
         return cls(series.coefficients_m, series.modes_m, mask, np.zeros(mask.shape),
-                   series.rate_hz, rate_hz, mode, offset_s, speed, basis, to_basis, synthesis_dtype)
+                   series.rate_hz, rate_hz, mode, offset_s, speed, basis, to_basis, synthesis_dtype,
+                   synthesis_block_frames)
 
     @classmethod
     def from_bag(cls, path: str | Path, rate_hz: float, *, mode: str = "loop",
-                 offset_s: float = 0.0, speed: float = 1.0, synthesis_dtype: str = "float32") -> "TelescopeSource":
+                 offset_s: float = 0.0, speed: float = 1.0, synthesis_dtype: str = "float32",
+                 synthesis_block_frames: int = 1) -> "TelescopeSource":
         """Replay a bag written by `bags.write_opd_bag`.
 
         When the bag's basis is complete and holds the coefficients of every
@@ -210,7 +231,8 @@ class TelescopeSource:
                 and basis.coefficients_m.shape[0] == num_frames):
             return cls(basis.coefficients_m, basis.modes_m, basis.mask, basis.mean_opd_m,
                        basis.rate_hz, rate_hz, mode, offset_s, speed, basis,
-                       (np.eye(basis.num_modes), np.zeros(basis.num_modes)), synthesis_dtype)
+                       (np.eye(basis.num_modes), np.zeros(basis.num_modes)), synthesis_dtype,
+                       synthesis_block_frames)
         stamps_ns, cube = bags.read_opd_cube(path)
         if num_frames < 2:
             raise ValueError(f"bag {path} holds {num_frames} frames; replay needs at least 2")
@@ -243,11 +265,30 @@ class TelescopeSource:
 
     def opd_m(self, k: int) -> np.ndarray:
         """Instantaneous OPD (n, n) [m] of loop frame ``k``."""
-        return self.synthesise(self.coefficients(k))
+        return self.frame_opd_m(k)
 
     def exposure_averaged_opd_m(self, k: int, exposure_s: float) -> np.ndarray:
         """Mean OPD (n, n) [m] over the ``exposure_s`` (loop time) ending at frame ``k``."""
-        return self.synthesise(self.coefficients(k, exposure_s))
+        return self.frame_opd_m(k, exposure_s)
+
+    def frame_opd_m(self, k: int, exposure_s: float = 0.0) -> np.ndarray:
+        """OPD (n, n) [m] of loop frame ``k``: instantaneous (``exposure_s`` 0) or exposure-averaged.
+
+        Synthesised ``synthesis_block_frames`` frames at a time (module notes).
+        """
+        if self._synthesis is None or self.synthesis_block_frames == 1:
+            return self.synthesise(self.coefficients(k, exposure_s))
+        self._index(k)  # refuses a frame past a "once" series' end, as coefficients() does
+        first = k - k % self.synthesis_block_frames
+        if self._block_key != (exposure_s, first):
+            stop = first + self.synthesis_block_frames
+            if self.num_frames is not None:
+                stop = min(stop, self.num_frames)
+            stream = self._stream if exposure_s == 0 else self._exposure_stream(exposure_s)
+            block = stream[[self._index(j) for j in range(first, stop)]].astype(self._synthesis.dtype)
+            self._block_pixels_m = block @ self._synthesis.T
+            self._block_key = (exposure_s, first)
+        return self._map_of(self._block_pixels_m[k - first])
 
     def coefficients(self, k: int, exposure_s: float = 0.0) -> np.ndarray:
         """Synthesis coefficients (K,) of frame ``k``: instantaneous, or averaged over ``exposure_s`` > 0."""
@@ -256,9 +297,12 @@ class TelescopeSource:
 
     def synthesise(self, coefficients: np.ndarray) -> np.ndarray:
         """OPD map (n, n) [m] of synthesis coefficients (K,) (`coefficients`)."""
+        return self._map_of(coefficients if self._synthesis is None
+                            else self._synthesis @ np.asarray(coefficients, dtype=self._synthesis.dtype))
+
+    def _map_of(self, pixels_m: np.ndarray) -> np.ndarray:
+        """The static map with the synthesised ``pixels_m`` (P,) added on the mask."""
         opd_m = np.array(self.mean_opd_m, dtype=float)
-        pixels_m = (coefficients if self._synthesis is None
-                    else self._synthesis @ np.asarray(coefficients, dtype=self._synthesis.dtype))
         opd_m.reshape(-1)[self._pixels] = self._mean_pixels_m + pixels_m
         return opd_m
 

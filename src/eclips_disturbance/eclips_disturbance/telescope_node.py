@@ -71,6 +71,9 @@ PARAMS = [
           "bytes a frame, each pixel within 2.5e-6 of the sum of its terms' magnitudes "
           "(eclips_disturbance.replay); float64 for frames exact to float64 rounding",
           choices=SYNTHESIS_DTYPES),
+    Param("synthesis_block_frames", 16, "modal frames synthesised together, in one matrix-matrix product "
+          "(eclips_disturbance.replay): the synthesis matrix is read once per block instead of once a frame; "
+          "1: each frame on its own", min_value=1, max_value=1024),
     Param("max_frames", 0, "stop publishing after this many frames (0: never)", min_value=0),
     Param("wait_for_loop", True, "before frame 0, wait until WFS, RTC and DM report their outputs connected"),
     RECORD_DECIMATION,
@@ -121,12 +124,13 @@ class TelescopeNode(LoopNode):
             basis = pca(series)
             source = TelescopeSource.from_series(series, p["rate_hz"], basis=basis, mode=p["replay_mode"],
                                                  offset_s=p["offset_s"], speed=p["speed"],
-                                                 synthesis_dtype=p["synthesis_dtype"])
+                                                 synthesis_dtype=p["synthesis_dtype"],
+                                                 synthesis_block_frames=p["synthesis_block_frames"])
             self.pupil_id, self.pixel_scale_m = series.pupil.pupil_id, series.pupil.pixel_scale_m
         else:
             source = load_file(self.get_name(), "bag_path", p["bag_path"], lambda path: TelescopeSource.from_bag(
                 path, p["rate_hz"], mode=p["replay_mode"], offset_s=p["offset_s"], speed=p["speed"],
-                synthesis_dtype=p["synthesis_dtype"]))
+                synthesis_dtype=p["synthesis_dtype"], synthesis_block_frames=p["synthesis_block_frames"]))
             self.pupil_id = source.basis.pupil_id if source.basis is not None else ""
             self.pixel_scale_m = LUVOIR_A_DIAMETER_M / source.mask.shape[0]
         self.basis_id = source.basis.basis_id if source.basis is not None else ""
@@ -160,17 +164,16 @@ class TelescopeNode(LoopNode):
         """Publish the frame whose exposure ends at ``exposure_end_s`` (simulated or wall clock)."""
         started = time.perf_counter()
         k = self.frame_index
-        coefficients = self.coefficients_of(k)
-        opd_m = self.source.synthesise(coefficients)
-        projection_m = None if self.projection is None else coefficients @ self.projection[0] + self.projection[1]
-        data = self.pub.publish({
+        opd_m = self.source.frame_opd_m(k + 1, self.exposure_s)
+        projection_m = (None if self.projection is None
+                        else self.coefficients_of(k) @ self.projection[0] + self.projection[1])
+        record = self.record_pub if self.record_pub is not None and k % self.decimation == 0 else None
+        self.pub.publish({
             **stamp_fields(exposure_end_s), "frame_id": "pupil", "frame_index": k,
             "grid_size_px": opd_m.shape[0], "pixel_scale_m": self.pixel_scale_m, "pupil_id": self.pupil_id,
             "basis_id": self.basis_id, "exposure_start_s": exposure_end_s - self.period_s,
             "exposure_s": self.exposure_s, "opd_m": opd_m,
-            "basis_coefficients_m": projection_m})
-        if self.record_pub is not None and k % self.decimation == 0:
-            self.record_pub.publish_bytes(data)
+            "basis_coefficients_m": projection_m}, also=record)
         self.times.mark("exposure_end", k, exposure_end_s)
         self.times.mark("published", k, self.pub.sent_at_s)
         self.count_processed(k, started, others_s=self.pub.direct_readers_s)

@@ -196,16 +196,15 @@ class WfsNode(LoopNode):
             self.dm_truths.discard_before(end_s)
         self.exposure.dm.discard_before(end_s)
         self.last_image_window = (start_s, end_s)
-        data = self.image_pub.publish({
+        record = self.record_pub if self.record_pub is not None and k % self.decimation == 0 else None
+        self.image_pub.publish({
             **self.stamp_like(frame), "frame_index": k, "exposure_start_s": start_s, "exposure_s": end_s - start_s,
             "grid_size_px": self.p["pixels_across"],
             "pixel_scale_m": frame["pixel_scale_m"] * self.dm_shape[0] / self.p["pixels_across"],
             "pupil_id": frame["pupil_id"], "star_magnitude_v": float(self.p["magnitude_v"]),
             "image_e": result.image_e, "basis_id": self.basis.basis_id if self.basis is not None else "",
-            "true_disturbance_m": truths[0], "true_residual_m": truths[1]})
+            "true_disturbance_m": truths[0], "true_residual_m": truths[1]}, also=record)
         self.times.mark("published", k, self.image_pub.sent_at_s)
-        if self.record_pub is not None and k % self.decimation == 0:
-            self.record_pub.publish_bytes(data)
         self.count_processed(k, started, others_s=self.image_pub.direct_readers_s)
 
     def _disturbance_on_basis(self, frame: dict, opd_m: np.ndarray) -> np.ndarray | None:
