@@ -7,8 +7,10 @@ Run::
 
 Each loop message type is filled as the nodes fill it in the demo's
 configuration (128 px OPD frame, 64 px WFS image, 40 basis modes, 10
-controlled) and timed four ways in alternation: ``WireCodec.encode`` and
-``WireCodec.decode`` (eclips_common.wire, what the nodes run) and rclpy's
+controlled) and timed five ways in alternation: ``WireCodec.encode`` and
+``WireCodec.decode`` (eclips_common.wire: what a message to another process
+costs its two ends), ``WireCodec.normalize`` (what a message to a reader in
+the publisher's process costs instead, both ends) and rclpy's
 ``serialize_message`` and ``deserialize_message`` of the same message (the
 baseline: what a node publishing message objects pays). Each figure is the
 best of ``--repeats`` batches of ``--number`` calls, in microseconds a call:
@@ -66,6 +68,7 @@ def time_codecs(repeats: int, number: int) -> dict[str, dict[str, float]]:
         if deserialize_message(serialize_message(message), msg_type) != message:
             raise RuntimeError(f"{msg_type.__name__}: rclpy does not read back what it writes")
         ways = {"encode": lambda: codec.encode(values), "decode": lambda: codec.decode(data),
+                "normalize": lambda: codec.normalize(values),
                 "rclpy serialize": lambda: serialize_message(message),
                 "rclpy deserialize": lambda: deserialize_message(data, msg_type)}
         best = dict.fromkeys(ways, float("inf"))

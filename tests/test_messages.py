@@ -215,6 +215,7 @@ def test_the_codec_benchmark_fills_every_loop_message_as_rclpy_reads_it(capsys):
         assert message.header.frame_id == "pupil" and message.basis_id == "sample_b_pca"
     assert bench.main(["--repeats", "1", "--number", "2"]) == 0
     rows = capsys.readouterr().out.splitlines()
-    assert rows[1].split() == ["message", "encode", "decode", "rclpy", "serialize", "rclpy", "deserialize"]
+    assert rows[1].split() == ["message", "encode", "decode", "normalize", "rclpy", "serialize", "rclpy",
+                               "deserialize"]
     assert [row.split()[0] for row in rows[2:]] == ["OpdFrame", "WfsFrame", "DmCommand", "DmState", "sum"]
     assert all(float(value) > 0 for row in rows[2:] for value in row.split()[1:])

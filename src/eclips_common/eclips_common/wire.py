@@ -67,6 +67,19 @@ def _flatten(msg_type, prefix: str = "") -> list[tuple[str, str]]:
     return fields
 
 
+def _unchanged_by_round_trip(kind: str) -> tuple[type | None, int | None, int | None]:
+    """(type, lowest, highest) of the values of a field of ``kind`` that CDR leaves as they are."""
+    if kind == "double":
+        return float, None, None
+    if kind == "boolean":
+        return bool, None, None
+    if kind in _PRIMITIVES and kind != "float":
+        bits = 8 * struct.calcsize(_PRIMITIVES[kind])
+        signed = _PRIMITIVES[kind].islower()
+        return int, -(1 << (bits - 1)) if signed else 0, (1 << (bits - 1 if signed else bits)) - 1
+    return None, None, None     # float32 rounds, strings and sequences have their own path
+
+
 class WireCodec:
     """CDR encoder and decoder of one message type.
 
@@ -102,6 +115,10 @@ class WireCodec:
                 dtype = _SEQUENCES[kind]
                 # The count is a uint32 (aligned to 4); the elements align to their own size.
                 self._plan.append((_SEQUENCE, name, dtype, 4, None))
+        self._names = frozenset(names)
+        # normalize's shortcut for each field: the Python type (and range) a value of which
+        # the CDR round trip leaves as it is.
+        self._unchanged = [_unchanged_by_round_trip(kind) for _, kind in self.fields]
 
     def encode(self, values: dict) -> bytes:
         """CDR bytes of a message whose fields are ``values`` (missing ones: zero, '' or empty).
@@ -156,28 +173,34 @@ class WireCodec:
         """
         self._refuse_unknown(values)
         message = {}
-        for kind, name, packer, _, default in self._plan:
+        for (kind, name, spec, _, default), (same_type, low, high) in zip(self._plan, self._unchanged):
             value = values.get(name, default)
             if kind == _PRIMITIVE:
+                if type(value) is same_type and (low is None or low <= value <= high):
+                    message[name] = value
+                    continue
                 try:
-                    message[name] = packer.unpack(packer.pack(value))[0]
+                    message[name] = spec.unpack(spec.pack(value))[0]
                 except struct.error as exc:
                     raise ValueError(f"{self.msg_type.__name__}.{name} = {value!r}: {exc}") from exc
             elif kind == _STRING:
-                self._utf8(name, value)
+                if not (type(value) is str and value.isascii()):
+                    self._utf8(name, value)
                 message[name] = value
             else:
-                array = self._array(name, value, packer)
-                if isinstance(value, np.ndarray) and np.may_share_memory(array, value):
-                    array = array.copy()
+                if type(value) is np.ndarray and value.dtype == spec:
+                    array = value.flatten()   # a C-order copy
+                else:
+                    array = self._array(name, value, spec)
+                    if isinstance(value, np.ndarray) and np.may_share_memory(array, value):
+                        array = array.copy()
                 array.flags.writeable = False
                 message[name] = array
         return message
 
     def _refuse_unknown(self, values: dict) -> None:
-        unknown = set(values) - {name for name, _ in self.fields}
-        if unknown:
-            raise ValueError(f"{self.msg_type.__name__}: no field(s) {sorted(unknown)}")
+        if not self._names.issuperset(values):
+            raise ValueError(f"{self.msg_type.__name__}: no field(s) {sorted(set(values) - self._names)}")
 
     def _utf8(self, name: str, value) -> bytes:
         if not isinstance(value, str):

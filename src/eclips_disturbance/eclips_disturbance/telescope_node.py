@@ -18,7 +18,9 @@ Timing:
   as the slowest node, and the published series does not depend on timing.
   Where the DM states reach this node by direct calls (the whole loop in one
   process, eclips_common.intra), a frame's answer arrives before its publish
-  returns: one frame is published per executor task, and the next is posted.
+  returns: ``lockstep_frames_per_task`` frames are published per executor task,
+  and the next task is posted; the executor runs its timers, the status and a
+  stop request between tasks.
 
 Frame k covers the exposure window [k, k + 1) / rate_hz in lockstep, and the
 period that ended at the tick in real time; the stamp and ``exposure_start_s``
@@ -52,6 +54,8 @@ PARAMS = [
     TIMING,
     Param("lockstep_lookahead_frames", 2, "frames published ahead of the last answered one (lockstep)",
           min_value=0, max_value=100),
+    Param("lockstep_frames_per_task", 8, "lockstep, loop in one process: frames run per executor task; "
+          "between two, the executor runs its timers and sees a stop request", min_value=1, max_value=1000),
     Param("source", "synthetic", "disturbance source", choices=("synthetic", "bag")),
     Param("sample", "B", "synthetic sample", choices=tuple(SAMPLE_NAMES)),
     Param("series_duration_s", 20.0, "length of the synthetic series [s]", min_value=0.1, max_value=3600.0),
@@ -232,11 +236,13 @@ class TelescopeNode(LoopNode):
                 and self.frame_index <= self.last_answered + 1 + self.p["lockstep_lookahead_frames"])
 
     def publish_allowed(self) -> None:
+        frames = 0
         while self._allowed():
             self.publish_frame((self.frame_index + 1) * self.period_s)
-            if self.answers_direct:
-                # The frame's whole chain, its answer included, ran inside that publish:
-                # one frame a task, or the series would run inside this one callback and
+            frames += 1
+            if self.answers_direct and frames == self.p["lockstep_frames_per_task"]:
+                # Each frame's whole chain, its answer included, ran inside its publish:
+                # a few frames a task, or the series would run inside this one callback and
                 # the executor would never run its timers or see a stop request.
                 self._post_next()
                 break

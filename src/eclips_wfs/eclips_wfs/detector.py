@@ -123,8 +123,9 @@ class ZwfsDetector:
 
         The draws, and so the images, are those of the full-array formula
         (one standard normal per pixel, then Poisson for the dim lit pixels in
-        order); only the arithmetic of the usual case (no bright pixel, every
-        pixel lit) skips its no-op terms.
+        order); only the arithmetic of the two usual cases (no bright pixel and
+        every pixel lit: a faint star; every pixel bright: a bright one) skips
+        its no-op terms.
         """
         if not isinstance(rng, np.random.Generator):
             raise ValueError("rng must be a numpy.random.Generator")
@@ -136,6 +137,12 @@ class ZwfsDetector:
         # without the masks: None stands for an all-False ``bright`` and an all-True ``dim``.
         usual = lowest_e > 0 and mean_e.max(initial=0.0) < GAUSSIAN_PHOTON_THRESHOLD_E
         bright = None if usual else mean_e >= GAUSSIAN_PHOTON_THRESHOLD_E
+        if bright is not None and bright.all():
+            # A bright star's usual case: every pixel's noise is its one normal draw (nothing dim).
+            noisy = np.sqrt(mean_e + self.read_noise_e ** 2)
+            noisy *= rng.standard_normal(mean_e.shape)
+            noisy += mean_e
+            return noisy
         if bright is not None and bright.any():
             # One normal draw per pixel carries the read noise and, for a bright pixel,
             # its photon noise too (the sum of two normal variables).
