@@ -186,6 +186,7 @@ class WireCodec:
             elif kind == _STRING:
                 if not (type(value) is str and value.isascii()):
                     self._utf8(name, value)
+                    value = str(value)   # a subclass of str decodes as str
                 message[name] = value
             else:
                 if type(value) is np.ndarray and value.dtype == spec:
