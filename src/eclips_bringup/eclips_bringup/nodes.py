@@ -6,7 +6,7 @@ of the run's parameter file):
 - ``composed``: telescope, WFS, RTC and DM in one process, each a ROS 2 node of
   its own on one context (ROS 2 composition). They hand each other messages by
   direct calls (``eclips_common.intra``): in real time on the process's
-  real-time thread, in lockstep one frame an executor task. The recorder runs
+  real-time thread, in lockstep a few frames an executor task. The recorder runs
   in a process of its own.
 - ``processes``: one process per node.
 - ``groups``: the processes listed in ``groups``, e.g. ``["telescope,wfs,dm", "rtc"]``

@@ -32,12 +32,12 @@ Rules, the same whatever the topic:
   readers in the process keep no DDS subscription (:meth:`IntraProcessBus.seal`);
   a second publisher of the topic in another process is not heard. The loop
   has one publisher per topic.
-- **In lockstep, a frame a task.** There a delivery at once would run the
+- **In lockstep, a few frames a task.** There a delivery at once would run the
   whole series inside the first callback: the answer to frame k reaches the
   telescope before its publish of frame k returns. So the telescope publishes
-  one frame per executor task (:meth:`eclips_common.node.LoopNode.post`) and
-  posts the next, and the executor runs its timers, the status and a stop
-  request between frames. The series, and every byte recorded, stay those of
+  ``lockstep_frames_per_task`` frames (8) per executor task
+  (:meth:`eclips_common.node.LoopNode.post`) and posts the next task, and the
+  executor runs its timers, the status and a stop request between tasks. The series, and every byte recorded, stay those of
   the DDS deployments (``tests/test_deployments.py``).
 """
 from __future__ import annotations
