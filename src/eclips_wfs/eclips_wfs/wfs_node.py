@@ -87,7 +87,7 @@ class WfsNode(LoopNode):
             # The truth of the residual is the telescope's projection minus the DM's. The DM's
             # is linear in its modal command (basis coefficients per mode, (K, num_modes)), and
             # its exposure mean weights the states as the OPD's does: a history of projections
-            # beside the history of maps costs 40 x 10 a state instead of 40 x 11k a frame.
+            # beside the history of DM states costs 40 x 10 a state instead of 40 x 11k a frame.
             self.dm_modal_truth = self.basis.project(self.dm_model.fitted_opd_m, remove_mean=False).T
             self.dm_truths = DmHistory(np.zeros(self.basis.num_modes))
         self.exposure = ExposureModel(detector, p["magnitude_v"], self.period_s, p["seed"], self.dm_state)
