@@ -38,7 +38,7 @@ from eclips_disturbance.replay import TelescopeSource  # noqa: E402
 from eclips_disturbance.synthetic import generate_sample, sample_basis_id  # noqa: E402
 from eclips_dm.dm import DeformableMirror, ModalDm  # noqa: E402
 from eclips_dm.driver import DmDriver  # noqa: E402
-from eclips_dm.state import LinearDmState, shape_of_command  # noqa: E402
+from eclips_dm.state import opd_of_shape, shape_of_command  # noqa: E402
 from eclips_rtc.rtc import ControllerSet, ModalRtc  # noqa: E402
 from eclips_rtc.transfer import LoopModel  # noqa: E402
 from eclips_wfs.calibrate import calibrate_basis  # noqa: E402
@@ -52,7 +52,7 @@ STAGE_NAMES = {"telescope": "telescope exposure-averaged OPD",
                "wfs": "WFS exposure (DM mean, ZWFS, binning, noise)",
                "truth": "truth projection (2 maps, all modes)",
                "rtc": "RTC estimate + control",
-               "dm": "DM command -> state (old: OPD map)"}
+               "dm": "DM command -> OPD"}
 DELAY_FRAMES = 1.5
 SEED = 1
 
@@ -67,6 +67,7 @@ class Loop:
         pupil = make_luvoir_a_pupil(grid_size_px)
         _, fast = make_zwfs_pair(pupil, dot_diameter_lod=1.06)
         self.detector = ZwfsDetector(fast, pixels_across, read_noise_e=1.0)
+        self.exposure = ExposureModel(self.detector, magnitude_v, self.period_s, SEED)
         # The baseline's telescope synthesises in float64, as the old code did.
         if grid_size_px == 128:
             self.source, self.source_float64 = (TelescopeSource.from_bag(BAG, rate_hz, synthesis_dtype=dtype)
@@ -81,9 +82,6 @@ class Loop:
         mirror = DeformableMirror(make_luvoir_a_pupil(grid_size_px), 64, 1e-6)
         self.driver = DmDriver(ModalDm(mirror, self.basis.modes_m[:num_modes]), DELAY_FRAMES,
                                self.period_s)
-        # As the WFS node: its DM history holds state vectors, one OPD map an exposure.
-        self.dm_state = LinearDmState(self.driver.modal_dm)
-        self.exposure = ExposureModel(self.detector, magnitude_v, self.period_s, SEED, self.dm_state)
         calibration = calibrate_basis(self.basis, pixels_across)
         self.controllers = ControllerSet.integrators([0.3] * num_modes, calibration.basis_id,
                                                      rate_hz, DELAY_FRAMES)
@@ -193,7 +191,8 @@ class Current:
     def reset(self) -> None:
         """A flat DM since forever."""
         exposure = self.loop.exposure
-        exposure.dm = DmHistory(np.zeros(self.loop.dm_state.size))
+        n = self.loop.detector.model.grid_size_px
+        exposure.dm = DmHistory(np.zeros((n, n)))
         self.dm_add = exposure.dm.add
         self.dm_discard_before = exposure.dm.discard_before
 
@@ -212,7 +211,7 @@ class Current:
 
     def dm(self, command_m: np.ndarray) -> np.ndarray:
         shape = shape_of_command(self.loop.driver.modal_dm, command_m)
-        return self.loop.dm_state.vector(shape.modal_m, shape.actuators_m)
+        return opd_of_shape(self.loop.driver.modal_dm, shape.modal_m, shape.actuators_m)
 
 
 def run_loop(path, loop: Loop, frames: int, warmup: int, keep: int):

@@ -10,7 +10,7 @@ from eclips_disturbance.pupil import bin_image, make_luvoir_a_pupil
 from eclips_disturbance.replay import TelescopeSource, synthesis_rounding_bound_m
 from eclips_disturbance.synthetic import generate_sample
 from eclips_dm.dm import DeformableMirror, ModalDm
-from eclips_dm.state import LinearDmState, opd_of_shape, shape_of_command
+from eclips_dm.state import opd_of_shape, shape_of_command
 from eclips_wfs.detector import GAUSSIAN_PHOTON_THRESHOLD_E, ZwfsDetector
 from eclips_wfs.sensor import DmHistory, ExposureModel
 from eclips_wfs.zwfs import _SERIES_MAX_ABS_RAD, FastZwfs, _sine_and_versine
@@ -290,36 +290,6 @@ def test_dm_opd_is_the_sum_of_fitted_modes(basis):
     shape = shape_of_command(modal, big_m)
     assert shape.clipped == np.count_nonzero(np.abs(actuators_m) > 1e-6) > 0
     np.testing.assert_array_equal(opd_of_shape(modal, shape.modal_m, shape.actuators_m), mirror.opd_m(actuators_m))
-
-
-def test_an_exposure_of_dm_state_vectors_is_the_exposure_of_their_maps(fast, basis):
-    """The WFS's DM history of LinearDmState vectors against one of OPD maps, clipped states included."""
-    mirror = DeformableMirror(make_luvoir_a_pupil(64), 16, stroke_m=1e-6)
-    modal = ModalDm(mirror, np.stack([np.kron(mode, np.ones((2, 2))) for mode in basis.modes_m[:4]]))
-    linear = LinearDmState(modal)
-    detector = ZwfsDetector(fast, 32)
-    by_vector = ExposureModel(detector, 5.0, 1e-3, seed=4, dm_state=linear)
-    by_map = ExposureModel(detector, 5.0, 1e-3, seed=4)
-    # The stroke limit at 3x the largest stroke of the first two commands: the third (20x) is clipped.
-    commands_m = 1e-9 * np.array([[1.0, -2.0, 0.5, 3.0], [-1.0, 1.0, 2.0, 0.0], [20.0, 0.0, -30.0, 10.0]])
-    mirror.stroke_m = 3 * max(np.abs(modal.actuators_m(c)).max() for c in commands_m[:2])
-    clipped = 0
-    for t_s, command_m in zip((0.0, 1.25e-3, 1.5e-3), commands_m):
-        shape = shape_of_command(modal, command_m)
-        clipped += shape.clipped > 0
-        by_vector.dm.add(t_s, linear.vector(shape.modal_m, shape.actuators_m))
-        by_map.dm.add(t_s, opd_of_shape(modal, shape.modal_m, shape.actuators_m))
-    assert clipped == 1                     # the last command hits the stroke limit
-    telescope_m = 3e-12 * np.random.default_rng(4).standard_normal((64, 64))
-    for start_s in (0.5e-3, 1.0e-3, 1.2e-3, 2.0e-3):   # flat + first, all three, clipped only
-        got, expected = (model.expose(3, telescope_m, start_s, start_s + 1e-3) for model in (by_vector, by_map))
-        scale_m = np.abs(expected.residual_opd_m).max()
-        np.testing.assert_allclose(got.residual_opd_m, expected.residual_opd_m, rtol=0, atol=1e-14 * scale_m)
-        np.testing.assert_allclose(got.image_e, expected.image_e, rtol=1e-12)
-    with pytest.raises(ValueError, match="3 modes"):
-        linear.vector(np.zeros(3))
-    with pytest.raises(ValueError, match="7 actuators"):
-        linear.vector(np.zeros(4), np.zeros(7))
 
 
 def test_the_precision_benchmark_measures_a_modal_bag_and_refuses_a_pixel_one(tmp_path, capsys):

@@ -71,62 +71,6 @@ def opd_of_shape(modal_dm: ModalDm, modal_m: np.ndarray, actuators_m: np.ndarray
     dm = modal_dm.dm
     if len(actuators_m) != dm.num_actuators:
         raise ValueError(f"DM state has {len(actuators_m)} actuators, the DM model {dm.num_actuators}")
-    return _strokes_opd_m(dm, np.asarray(actuators_m, dtype=float))
-
-
-def _strokes_opd_m(dm: DeformableMirror, strokes_m: np.ndarray) -> np.ndarray:
-    # The strokes are clipped already (by the DM that published them): no second clip.
     n = dm.pupil.grid_size_px
-    return REFLECTION_FACTOR * (dm.influence @ strokes_m).reshape(n, n)
-
-
-class LinearDmState:
-    """A DM state as one vector its OPD is linear in: [modal command (K), clipped strokes (N*N)].
-
-    An unclipped state fills the modal part, a clipped one the strokes (its
-    OPD is then their influence, `opd_of_shape`); the other part is zero. So
-    the OPD of a time-weighted mean of such vectors is the time-weighted mean
-    of the states' OPDs, and a WFS averaging the DM over an exposure averages
-    K + N*N numbers a state and forms one OPD map an exposure, instead of
-    forming a map a state and averaging the maps.
-
-    Parameters
-    ----------
-    modal_dm : ModalDm
-    """
-
-    def __init__(self, modal_dm: ModalDm):
-        self.modal_dm = modal_dm
-        self.num_modes = modal_dm.num_modes
-        self.size = self.num_modes + modal_dm.dm.num_actuators
-
-    def vector(self, modal_m: np.ndarray, actuators_m: np.ndarray | None = None) -> np.ndarray:
-        """The state vector (size,) of a published state (``actuators_m`` empty or None: unclipped).
-
-        Raises
-        ------
-        ValueError
-            If the state does not match the model (number of modes or actuators).
-        """
-        modal_m = np.asarray(modal_m, dtype=float)
-        if modal_m.shape != (self.num_modes,):
-            raise ValueError(f"DM state has {modal_m.size} modes, the DM model {self.num_modes}")
-        vector = np.zeros(self.size)
-        if actuators_m is None or len(actuators_m) == 0:
-            vector[:self.num_modes] = modal_m
-        elif len(actuators_m) != self.size - self.num_modes:
-            raise ValueError(f"DM state has {len(actuators_m)} actuators, the DM model "
-                             f"{self.size - self.num_modes}")
-        else:
-            vector[self.num_modes:] = actuators_m
-        return vector
-
-    def opd_m(self, vector: np.ndarray) -> np.ndarray:
-        """OPD map (n, n) of a state vector, or of a weighted mean of state vectors."""
-        opd_m = self.modal_dm.opd_m(vector[:self.num_modes])
-        strokes_m = vector[self.num_modes:]
-        # Two reductions: the usual window holds no clipped state, and the sparse product is skipped.
-        if strokes_m.max(initial=0.0) != 0 or strokes_m.min(initial=0.0) != 0:
-            opd_m += _strokes_opd_m(self.modal_dm.dm, strokes_m)
-        return opd_m
-
+    # The strokes are clipped already (by the DM that published them): no second clip.
+    return REFLECTION_FACTOR * (dm.influence @ np.asarray(actuators_m, dtype=float)).reshape(n, n)

@@ -20,16 +20,12 @@ from .detector import ZwfsDetector
 
 
 class DmHistory:
-    """DM states and the time each was applied.
-
-    A state is anything the exposure mean may weight: an OPD map, or a vector
-    the OPD is linear in (`eclips_dm.state.LinearDmState`, the modal projection
-    of the ground truth).
+    """DM OPD states and the time each was applied.
 
     Parameters
     ----------
-    initial_opd_m : ndarray
-        State held before the first applied command (a flat DM: zeros).
+    initial_opd_m : ndarray (n, n)
+        Shape held before the first applied command (a flat DM: zeros).
     """
 
     def __init__(self, initial_opd_m: np.ndarray):
@@ -110,30 +106,23 @@ class ExposureModel:
         Frame k's photon and read noise come from ``default_rng([seed, k])``: a
         frame's noise does not depend on what was computed before it, so runs are
         reproducible whatever the order frames are processed in.
-    dm_state : LinearDmState, optional
-        The DM's states as vectors their OPD is linear in (`eclips_dm.state`):
-        ``dm`` then holds such vectors, and an exposure forms the OPD of their
-        time-weighted mean, one map an exposure. None: ``dm`` holds OPD maps.
     """
 
     detector: ZwfsDetector
     magnitude_v: float
     exposure_s: float
     seed: int = 0
-    dm_state: object = None
     dm: DmHistory = field(init=False)
 
     def __post_init__(self):
         n = self.detector.model.grid_size_px
-        self.dm = DmHistory(np.zeros((n, n)) if self.dm_state is None else np.zeros(self.dm_state.size))
+        self.dm = DmHistory(np.zeros((n, n)))
 
     def expose(self, frame_index: int, telescope_opd_m: np.ndarray,
                start_s: float, end_s: float) -> WfsFrameResult:
         """Image of frame ``frame_index`` whose mean telescope OPD over [start_s, end_s) is given."""
-        # The DM's mean OPD is a fresh array of this frame: the residual takes its place.
+        # The mean is a fresh array of this frame: the residual takes its place.
         residual_opd_m = self.dm.mean_opd_m(start_s, end_s)
-        if self.dm_state is not None:
-            residual_opd_m = self.dm_state.opd_m(residual_opd_m)
         np.subtract(telescope_opd_m, residual_opd_m, out=residual_opd_m)
         rng = np.random.default_rng([self.seed, frame_index])
         image_e = self.detector.image_e(residual_opd_m, self.magnitude_v, self.exposure_s, rng)

@@ -34,7 +34,7 @@ from eclips_common.qos import (LOOP_QOS, TOPIC_DM_STATE, TOPIC_OPD, TOPIC_RECORD
 from eclips_common.wire import WirePublisher, create_wire_subscription
 from eclips_disturbance.pca import PcaBasis
 from eclips_disturbance.pupil import make_luvoir_a_pupil
-from eclips_dm.state import LinearDmState, make_modal_dm
+from eclips_dm.state import make_modal_dm, opd_of_shape
 from eclips_msgs.msg import DmState, OpdFrame, WfsFrame
 
 from .detector import ZwfsDetector
@@ -75,22 +75,20 @@ class WfsNode(LoopNode):
                                  f"({p['pixels_across']}) must divide grid_size_px ({n})")
         _, fast = make_zwfs_pair(make_luvoir_a_pupil(n), dot_diameter_lod=p["dot_diameter_lod"])
         detector = ZwfsDetector(fast, p["pixels_across"], read_noise_e=p["read_noise_e"])
+        self.exposure = ExposureModel(detector, p["magnitude_v"], self.period_s, p["seed"])
         self.basis = self._load_basis()
         self.dm_model = None
-        self.dm_state = None
         if self.basis is not None:
             if p["num_modes"] > self.basis.num_modes:
                 raise ParameterError(self.get_name(), "num_modes", f"is {p['num_modes']}, the basis has "
                                      f"{self.basis.num_modes}")
             self.dm_model = make_modal_dm(self.basis.modes_m[:p["num_modes"]], p["num_actuators_across"])
-            self.dm_state = LinearDmState(self.dm_model)
             # The truth of the residual is the telescope's projection minus the DM's. The DM's
             # is linear in its modal command (basis coefficients per mode, (K, num_modes)), and
             # its exposure mean weights the states as the OPD's does: a history of projections
-            # beside the history of DM states costs 40 x 10 a state instead of 40 x 11k a frame.
+            # beside the history of maps costs 40 x 10 a state instead of 40 x 11k a frame.
             self.dm_modal_truth = self.basis.project(self.dm_model.fitted_opd_m, remove_mean=False).T
             self.dm_truths = DmHistory(np.zeros(self.basis.num_modes))
-        self.exposure = ExposureModel(detector, p["magnitude_v"], self.period_s, p["seed"], self.dm_state)
         self.pending: dict[int, dict] = {}
         self.next_frame = 0
         self.dm_answered = -1
@@ -129,10 +127,10 @@ class WfsNode(LoopNode):
         try:
             modal_m = from_float64_field(state["modal_m"], (self.dm_model.num_modes,), name="DmState.modal_m")
             actuators_m = from_float64_field(state["actuators_m"], name="DmState.actuators_m")
-            vector = self.dm_state.vector(modal_m, actuators_m)
+            opd_m = opd_of_shape(self.dm_model, modal_m, actuators_m)
             truth_m = (self.dm_modal_truth @ modal_m if actuators_m.size == 0
-                       else self.basis.project(self.dm_state.opd_m(vector), remove_mean=False))
-            self.exposure.dm.add(state["applied_time_s"], vector)
+                       else self.basis.project(opd_m, remove_mean=False))
+            self.exposure.dm.add(state["applied_time_s"], opd_m)
             self.dm_truths.add(state["applied_time_s"], truth_m)
         except ValueError as exc:
             self.count_rejected(str(exc), kind="dm")
