@@ -284,16 +284,19 @@ class TelescopeSource:
             stop = first + self.synthesis_block_frames
             if self.num_frames is not None:
                 stop = min(stop, self.num_frames)
-            stream = self._stream if exposure_s == 0 else self._exposure_stream(exposure_s)
-            block = stream[[self._index(j) for j in range(first, stop)]].astype(self._synthesis.dtype)
+            block = self._loop_stream(exposure_s)[[self._index(j) for j in range(first, stop)]]
+            block = block.astype(self._synthesis.dtype)
             self._block_pixels_m = block @ self._synthesis.T
             self._block_key = (exposure_s, first)
         return self._map_of(self._block_pixels_m[k - first])
 
     def coefficients(self, k: int, exposure_s: float = 0.0) -> np.ndarray:
         """Synthesis coefficients (K,) of frame ``k``: instantaneous, or averaged over ``exposure_s`` > 0."""
-        stream = self._stream if exposure_s == 0 else self._exposure_stream(exposure_s)
-        return stream[self._index(k)]
+        return self._loop_stream(exposure_s)[self._index(k)]
+
+    def _loop_stream(self, exposure_s: float) -> np.ndarray:
+        """Loop-rate synthesis coefficients of one period: instantaneous (0) or exposure-averaged."""
+        return self._stream if exposure_s == 0 else self._exposure_stream(exposure_s)
 
     def synthesise(self, coefficients: np.ndarray) -> np.ndarray:
         """OPD map (n, n) [m] of synthesis coefficients (K,) (`coefficients`)."""
