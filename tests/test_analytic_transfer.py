@@ -3,12 +3,12 @@ import numpy as np
 import pytest
 from scipy.signal import freqz, lfilter
 
-from eclips_rtc.controllers import ArmaBank, IntegratorBank
+from eclips_rtc.controllers import ArmaBank, IntegratorBank, stable_delay_frames
 from eclips_rtc.transfer import (LoopModel, LoopResponse, closed_loop_poles, controller_tf,
                                  delay_tf, integrator_loop_power, integrator_tf, is_stable,
                                  loop_tfs, max_integrator_gain, max_integrator_gain_discrete,
                                  max_integrator_gain_nyquist, measurement_noise_gain, nyquist_crossover_hz,
-                                 open_loop_tf, wfs_tf, zoh_tf)
+                                 open_loop_tf, pole_radius, wfs_tf, zoh_tf)
 
 RATE_HZ = 100.0
 T_S = 1.0 / RATE_HZ
@@ -207,3 +207,45 @@ def test_integrator_bank_and_validation():
         bank.update([1.0, np.inf])
     with pytest.raises(ValueError, match="delay_frames"):
         LoopModel(100.0, delay_frames=-1)
+
+
+@pytest.mark.parametrize("samples", [3, 5, 8])
+def test_the_stable_delay_of_an_integrator_is_the_closed_form_boundary(samples):
+    """An integrator ``g / (1 - x)`` behind a pure delay of N samples (``x^N``) is marginal at
+    ``g = 2 sin(pi / (2 (2N - 1)))``: with that gain the loop of 1.5 frames goes unstable at
+    ``delay_frames = N - 1``, where the sampled plant is ``x^N``."""
+    gain = 2 * np.sin(np.pi / (2 * (2 * samples - 1)))
+    assert stable_delay_frames(LoopModel(1000.0, 1.5), [gain], [1.0], 12.0) == pytest.approx(samples - 1, abs=1e-5)
+
+
+def test_the_stable_delay_bounds_the_stable_delays_and_is_searched_only_as_far_as_asked():
+    loop = LoopModel(1000.0, 1.5)
+    a, b = [0.296], [1.0]
+    delay = stable_delay_frames(loop, a, b, 10.0)
+    # Stable on a fine grid up to it, unstable just past it: an independent scan of the poles.
+    assert all(pole_radius(LoopModel(1000.0, d), a, b) < 1 for d in np.linspace(1.5, delay - 1e-4, 300))
+    assert pole_radius(LoopModel(1000.0, delay + 1e-4), a, b) > 1
+    assert 4 < delay < 5
+    assert stable_delay_frames(loop, a, b, 3.0) == np.inf          # 1.5 .. 4.5 frames: all stable
+    assert stable_delay_frames(loop, [0.0], [0.0], 10.0) == np.inf  # an uncontrolled mode
+    with pytest.raises(ValueError, match="unstable at its own delay"):
+        stable_delay_frames(LoopModel(1000.0, 6.0), a, b, 10.0)
+    with pytest.raises(ValueError, match="search_frames"):
+        stable_delay_frames(loop, a, b, 0.0)
+
+
+def test_a_bank_s_stable_delay_is_its_least_stable_mode_s_and_travels_with_it(monkeypatch):
+    import pickle
+
+    from eclips_rtc import controllers
+    loop = LoopModel(1000.0, 1.5)
+    bank = ArmaBank([[0.05], [0.296], [0.0]], [[1.0], [1.0], [0.0]], loop=loop)
+    expected = stable_delay_frames(loop, [0.296], [1.0], 10.0)
+    assert bank.stable_delay_frames(10.0) == expected
+    # Computed where the bank is made (a learner's worker), then pickled to the RTC with it:
+    # the RTC's frame callback does not search again.
+    restored = pickle.loads(pickle.dumps(bank))
+    monkeypatch.setattr(controllers, "stable_delay_frames", lambda *args: pytest.fail("searched again"))
+    assert restored.stable_delay_frames(10.0) == expected
+    with pytest.raises(ValueError, match="without a loop"):
+        ArmaBank([[0.3]], [[1.0]]).stable_delay_frames(10.0)

@@ -289,6 +289,35 @@ def test_a_frame_too_old_to_correct_is_skipped_and_the_next_fresh_one_answered(r
     assert (rtc.frames_lost, rtc.frames_rejected) == (0, 0)
 
 
+def test_a_frame_older_than_the_controllers_stable_delay_is_skipped_under_a_looser_age_limit(small_run,
+                                                                                              ros_context):
+    """A command computed from it would land where the loop diverges (an integrator of gain 0.296 goes
+    unstable past 4.82 frames of delay): a backlog of such frames after a stall opened a 1 kHz loop."""
+    from eclips_rtc.controllers import stable_delay_frames
+    from eclips_rtc.transfer import LoopModel
+    gain = 0.296
+    with _running_rtc(small_run, ros_context, controller_file="", integrator_gain=gain,
+                      max_frame_age_frames=10.0) as (rtc, sent, frame):
+        limit_frames = stable_delay_frames(LoopModel(RATE_HZ, rtc.p["delay_frames"]), [gain], [1.0], 8.5)
+        assert 4.8 < limit_frames < 4.9
+        assert rtc.max_frame_age_s == pytest.approx(limit_frames * PERIOD_S)
+        rtc.on_image(frame(0, age_frames=limit_frames - 0.3))
+        rtc.on_image(frame(1, age_frames=limit_frames + 0.3))
+        assert [c["answers_frame_index"] for c in sent] == [0]
+        assert rtc.frames_skipped == 1
+        assert "unstable past 4.8" in rtc.last_message and "max_frame_age_frames 10" in rtc.last_message
+    # A limit below the stable delay is the limit.
+    with _running_rtc(small_run, ros_context, controller_file="", integrator_gain=gain,
+                      max_frame_age_frames=3.0) as (rtc, sent, frame):
+        assert rtc.max_frame_age_s == pytest.approx(3.0 * PERIOD_S)
+        assert rtc.frame_age_limit == "max_frame_age_frames 3"
+    # 0 answers every frame, however old.
+    with _running_rtc(small_run, ros_context, controller_file="", integrator_gain=gain,
+                      max_frame_age_frames=0.0) as (rtc, sent, frame):
+        rtc.on_image(frame(0, age_frames=20.0))
+        assert [c["answers_frame_index"] for c in sent] == [0]
+
+
 def test_a_new_rtc_whose_stream_stops_before_its_first_command_sends_no_safe_state(small_run, realtime_rtc):
     """Nothing to hold yet: a flat "hold" would undo the shape an earlier RTC left on the DM."""
     rtc, sent, frame = realtime_rtc

@@ -260,6 +260,24 @@ def test_a_fit_outside_the_delay_margin_is_refused_naming_the_delay():
         LearningConfig("lqg", 100, delay_margin_frames=-1.0)
 
 
+def test_a_fit_brings_its_stable_delay_when_asked_for_it(monkeypatch):
+    """The real-time RTC skips frames older than it; the swap, in a frame's callback, must not search."""
+    from eclips_rtc import controllers
+    from eclips_rtc.controllers import stable_delay_frames
+    loop = LoopModel(100.0, 1.5)
+    phi = disturbance_m(100.0, 1000)
+    telemetry = PolTelemetry(loop, 2, 1000)
+    run_loop(IntegratorBank([0.3, 0.3]), loop, phi, 1e-13, telemetry=telemetry)
+    update = fit_and_check(LearningConfig("learned_predictor", 1000, stable_delay_search_frames=8.5),
+                           telemetry.pol_m(), loop, 1)
+    assert update.bank is not None, update.refused
+    expected = min(stable_delay_frames(loop, update.bank.a[m], update.bank.b[m], 8.5) for m in range(2))
+    monkeypatch.setattr(controllers, "stable_delay_frames", lambda *args: pytest.fail("searched again"))
+    assert update.bank.stable_delay_frames(8.5) == expected
+    with pytest.raises(ValueError, match="stable_delay_search_frames"):
+        LearningConfig("lqg", 100, stable_delay_search_frames=-1.0)
+
+
 def test_fit_faults_are_refusals_not_crashes():
     loop = LoopModel(100.0, 1.5)
     short = np.zeros((20, 2))

@@ -73,6 +73,8 @@ rtc:
     # exposure ended is skipped (the DM holds) instead of answered late; 0 = never.
     # Too low, and the machine's own stalls (30-80 ms seen here) lose frames even at
     # 100 Hz; too high, and the queue after a stall delays the loop enough to diverge.
+    # A frame older than the delay past which the controllers' loop is unstable is
+    # skipped too, when that is less (ArmaBank.stable_delay_frames; the RTC logs it).
     max_frame_age_frames: 10.0
     safe_state: hold           # hold: repeat the last command; bleed: scale it by bleed_factor_per_frame each frame
     bleed_factor_per_frame: 0.99

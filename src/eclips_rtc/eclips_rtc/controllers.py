@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.polynomial import polynomial as npoly
+from scipy.optimize import brentq
 from scipy.signal import lfilter
 
 from eclips_rtc.transfer import LoopModel, closed_loop_poles, measurement_noise_gain, pole_radius
@@ -32,6 +33,50 @@ def arma_to_pol_controller(a, b, plant: np.ndarray) -> tuple[np.ndarray, np.ndar
     """
     a = np.asarray(a, dtype=float)
     return a, npoly.polyadd(np.concatenate([[1.0], -np.asarray(b, dtype=float)]), npoly.polymul(a, plant))
+
+
+def stable_delay_frames(loop: LoopModel, a, b, search_frames: float, step_frames: float = 0.1) -> float:
+    """Delay up to which one mode's closed loop stays stable, from ``loop.delay_frames`` on.
+
+    A frame the RTC answers late lands its command later than the controller was
+    designed for; delayed so for long enough (a backlog after a stall), a loop
+    past this delay diverges. The delays ``loop.delay_frames + j step_frames``
+    up to ``search_frames`` more are checked (``transfer.pole_radius`` of the
+    sampled loop at each); between the last stable one and the first unstable
+    one the boundary (pole modulus 1) is solved to 1e-6 frame.
+
+    Returns
+    -------
+    float
+        The delay [frames] at which a closed-loop pole reaches the unit circle;
+        ``inf`` when the loop is stable at every delay checked (an uncontrolled
+        mode, ``a = 0``, always is). An unstable window narrower than
+        ``step_frames`` can be missed.
+
+    Raises
+    ------
+    ValueError
+        If the loop is unstable at its own delay, or the search span or step is not > 0.
+    """
+    if not (search_frames > 0 and step_frames > 0):
+        raise ValueError(f"search_frames and step_frames must be > 0, got {search_frames}, {step_frames}")
+    a, b = np.atleast_1d(np.asarray(a, dtype=float)), np.atleast_1d(np.asarray(b, dtype=float))
+    if not np.any(a):
+        return np.inf
+
+    def excess(delay_frames: float) -> float:
+        return pole_radius(LoopModel(loop.rate_hz, delay_frames), a, b) - 1.0
+
+    if excess(loop.delay_frames) >= 0:
+        raise ValueError(f"controller a = {a.tolist()}, b = {b.tolist()}: the closed loop is unstable at its "
+                         f"own delay ({loop.delay_frames:g} frames)")
+    delays = loop.delay_frames + step_frames * np.arange(1, int(np.floor(search_frames / step_frames)) + 1)
+    stable_frames = loop.delay_frames
+    for delay_frames in delays:
+        if excess(delay_frames) >= 0:
+            return float(brentq(excess, stable_frames, delay_frames, xtol=1e-6))
+        stable_frames = delay_frames
+    return np.inf
 
 
 class ArmaBank:
@@ -99,6 +144,7 @@ class ArmaBank:
         self.loop = loop
         self._pole_radii = radii if loop is not None else None
         self.noise_gains = None if loop is None else self._noise_gains_from_scratch(loop)
+        self._stable_delays_frames: dict[float, float] = {}
         self._measurements = np.zeros_like(a)
         self._commands = np.zeros_like(b)
 
@@ -164,6 +210,26 @@ class ArmaBank:
             For a mode whose closed loop in ``loop`` is not stable.
         """
         return self.noise_gains if loop == self.loop else self._noise_gains_from_scratch(loop)
+
+    def stable_delay_frames(self, search_frames: float) -> float:
+        """Delay [frames] past which the first mode's closed loop goes unstable, in the loop the bank was
+        checked for (:func:`stable_delay_frames`, searched up to ``search_frames`` past its delay).
+
+        ``inf`` when every mode is stable over the whole search. Kept per ``search_frames``: the bank
+        a learner's worker makes is asked there, and the frame callback that swaps it in gets the value.
+
+        Raises
+        ------
+        ValueError
+            If the bank was built without a loop.
+        """
+        if self.loop is None:
+            raise ValueError("the bank was built without a loop: no delay to start from")
+        key = float(search_frames)
+        if key not in self._stable_delays_frames:
+            self._stable_delays_frames[key] = min(
+                stable_delay_frames(self.loop, self.a[m], self.b[m], key) for m in range(self.num_modes))
+        return self._stable_delays_frames[key]
 
     def settling_frames(self, loop: LoopModel, tolerance: float = 1e-3) -> int:
         """Frames after which the slowest mode's closed-loop free response is below ``tolerance`` of its start.

@@ -480,6 +480,9 @@ class LearningConfig:
         to this many frames (checked at +-margin and +-margin/2; 0 = the nominal delay
         only). Learned predictors are tuned to the delay: sample B at 100 Hz and M_V 0, the
         learned predictor's loop is unstable at 1 and at 2 frames (docs/closed_loop.md).
+    stable_delay_search_frames : float
+        How far past the nominal delay a fit's stable delay (``ArmaBank.stable_delay_frames``)
+        is searched, where it is fitted (a real-time RTC skips frames older than it); 0 = not searched.
     """
 
     kind: str
@@ -488,12 +491,15 @@ class LearningConfig:
     predictor_regularisation: float | None = None
     max_lines: int = 2
     delay_margin_frames: float = 0.0
+    stable_delay_search_frames: float = 0.0
 
     def __post_init__(self):
         if self.kind not in LEARNED_KINDS:
             raise ValueError(f"learned controller kind must be one of {LEARNED_KINDS}, got {self.kind!r}")
         if not self.delay_margin_frames >= 0:
             raise ValueError(f"delay_margin_frames must be >= 0, got {self.delay_margin_frames}")
+        if not self.stable_delay_search_frames >= 0:
+            raise ValueError(f"stable_delay_search_frames must be >= 0, got {self.stable_delay_search_frames}")
 
     def check_delay_margin(self, a, b, loop: LoopModel) -> None:
         """Raise ValueError, naming the mode and the delay, when a mode's loop is unstable within the margin."""

@@ -53,12 +53,16 @@ def _import_learning() -> int:
 
 def fit_and_check(config: LearningConfig, pol_m: np.ndarray, loop: LoopModel, fit_index: int,
                   fixed: tuple[np.ndarray, np.ndarray] | None = None) -> Update:
-    """One fit (``fixed``: the loop's fixed recursion, as ``learn_controller``) and its pole check; any
-    fault of the fit or of its result is a refusal (never raises)."""
+    """One fit (``fixed``: the loop's fixed recursion, as ``learn_controller``) and its pole check, and
+    the bank's stable delay when ``config.stable_delay_search_frames`` asks for it (kept in the bank:
+    the frame callback that swaps it in does not search); any fault of the fit or of its result is a
+    refusal (never raises)."""
     try:
         a, b = learn_controller(config, pol_m, loop, fixed)
         bank = ArmaBank(a, b, loop=loop)
         config.check_delay_margin(bank.a, bank.b, loop)
+        if config.stable_delay_search_frames:
+            bank.stable_delay_frames(config.stable_delay_search_frames)
     except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
         return Update(fit_index, pol_m.shape[0], None, f"{type(exc).__name__}: {exc}")
     return Update(fit_index, pol_m.shape[0], bank)

@@ -14,7 +14,10 @@ Faults (``docs/faults.md``, logic in ``safety.py``):
   holds. An RTC that has sent no command yet sends none then: it holds nothing,
   and the DM keeps the shape an earlier RTC left. (In lockstep, time stops with
   the frames: a dead WFS stalls the loop.)
-- ``realtime`` only: a WFS frame older than ``max_frame_age_frames`` at arrival is
+- ``realtime`` only: a WFS frame older at arrival than ``max_frame_age_frames``, or
+  than the delay past which a mode's closed loop is unstable if it is less
+  (``ArmaBank.stable_delay_frames``: its command would land that late, and a backlog
+  of such frames makes the loop diverge), is
   skipped (no command; the DM holds; counted late and skipped), and so is every
   older frame still queued behind it: the RTC answers the newest one (it catches
   up at once after a stall instead of going through the backlog frame by frame).
@@ -80,7 +83,8 @@ PARAMS = [
     Param("bleed_factor_per_frame", 0.99, "factor on the command each frame in the bleed safe state, in (0, 1)",
           min_value=0.0, max_value=1.0),
     Param("max_frame_age_frames", 10.0, "realtime only: a WFS frame that reaches the RTC more than this many "
-          "frame periods after its exposure ended is skipped (no command: the DM holds; counted late); "
+          "frame periods after its exposure ended is skipped (no command: the DM holds; counted late), and so is "
+          "one older than the delay past which the controllers' loop is unstable, when that is less; "
           "0 = use every frame", min_value=0.0, max_value=1000.0),
     Param("divergence_threshold_m", 1e-9, f"rms of the reconstructed residual of the controlled modes, over "
           f"{DIVERGENCE_WINDOW_FRAMES} frames, that opens the loop [m]", min_value=1e-15, max_value=1.0),
@@ -122,7 +126,11 @@ class RtcNode(LoopNode):
         self.image_shape = self.rtc.calibration.reference_image.shape
         self.period_s = 1.0 / self.p["rate_hz"]
         self.delay_s = self.p["delay_frames"] * self.period_s
-        self.max_frame_age_s = self.p["max_frame_age_frames"] * self.period_s if self.p["timing"] == "realtime" else 0.0
+        # How far past the nominal delay the controllers' stable delay matters: up to the age limit.
+        self.stable_delay_search_frames = (max(self.p["max_frame_age_frames"] - self.p["delay_frames"], 0.0)
+                                           if self.p["timing"] == "realtime" else 0.0)
+        self.max_frame_age_s = None
+        self._set_frame_age_limit(self.rtc.controllers)
         self.command_index = 0
         self.last_wfs_index = -1
         self.last_command_m = np.zeros(self.rtc.num_modes)
@@ -160,6 +168,22 @@ class RtcNode(LoopNode):
         return safe_command, DivergenceDetector(p["divergence_threshold_m"], grace_frames=p["divergence_grace_frames"],
                                                 noise_factor=p["divergence_noise_factor"])
 
+    def _set_frame_age_limit(self, bank) -> None:
+        """The age [s] past which a WFS frame is skipped (0: none is) with ``bank``, and the words that say why;
+        logged when it changes."""
+        limit_frames = self.p["max_frame_age_frames"] if self.p["timing"] == "realtime" else 0.0
+        age_s, why = limit_frames * self.period_s, f"max_frame_age_frames {limit_frames:g}"
+        if self.stable_delay_search_frames:
+            # Known already for a bank a learner's worker made (LearningConfig.stable_delay_search_frames).
+            stable_frames = bank.stable_delay_frames(self.stable_delay_search_frames)
+            if stable_frames < limit_frames:
+                age_s, why = stable_frames * self.period_s, (f"the controllers' loop is unstable past "
+                                                             f"{stable_frames:.2f} frames of delay; {why}")
+        if age_s and age_s != self.max_frame_age_s:
+            self.get_logger().info(f"WFS frames older than {age_s / self.period_s:.2f} frames at arrival are "
+                                   f"skipped ({why})")
+        self.max_frame_age_s, self.frame_age_limit = age_s, why
+
     def _build_learning(self) -> tuple[PolTelemetry, OnlineLearner | None]:
         p, name = self.p, self.get_name()
         loop = LoopModel(p["rate_hz"], p["delay_frames"])
@@ -172,7 +196,8 @@ class RtcNode(LoopNode):
         window_frames = max(int(round(p["learning_window_s"] * p["rate_hz"])), loop.discrete_plant().size)
         config = LearningConfig(p["controller"], window_frames, p["predictor_order"],
                                 None if p["predictor_regularisation"] < 0 else p["predictor_regularisation"],
-                                p["lqg_max_lines"], p["learning_delay_margin_frames"])
+                                p["lqg_max_lines"], p["learning_delay_margin_frames"],
+                                self.stable_delay_search_frames)
         learner = OnlineLearner(config, loop, update_frames=max(1, int(round(p["learning_update_period_s"]
                                                                              * p["rate_hz"]))),
                                 min_frames=max(1, int(round(p["learning_min_window_s"] * p["rate_hz"]))),
@@ -193,6 +218,7 @@ class RtcNode(LoopNode):
             span = update.bank.settling_frames(self.telemetry.loop)
             try:
                 self.rtc.swap_controllers(update.bank, self.telemetry.pol_m(span))
+                self._set_frame_age_limit(update.bank)
             except ValueError as exc:
                 refused = f"at the swap: {exc}"
         if update.bank is None or refused:
@@ -327,7 +353,7 @@ class RtcNode(LoopNode):
         self.frames_skipped += 1
         self._skipped_in_row += 1
         message = (f"WFS frame {frame_index} skipped: {age_s / self.period_s:.1f} frames old at the RTC "
-                   f"(max_frame_age_frames {self.p['max_frame_age_frames']:g}); the DM holds")
+                   f"({self.frame_age_limit}); the DM holds")
         if self.state == RUNNING and self._skipped_in_row >= self.p["wfs_timeout_frames"]:
             self.set_state(SKIPPING, f"{self._skipped_in_row} frames skipped in a row, the loop no longer "
                                       f"commands: {message}", "warning")
