@@ -167,8 +167,12 @@ def run_loop_once(args, pixels_across: int, rate_hz: float, duration_s: float, r
              for name, s in sorted(monitor.latest.items())}
     missing = [name for name in loop_stats.LOOP_NODE_NAMES if not (log_dir / f"{name}.npz").is_file()]
     clean = all(code in (0, -signal.SIGINT) for code in exits.values())
+    # An opened loop still answers every frame (flat safe-state commands, applied on time): no
+    # frame is lost, and only the RTC's status while open says it no longer corrects anything.
+    opened = None if monitor is None or monitor.opened is None else monitor.opened.message
     result = {"outcome": outcome, "exit": exits, "wall_s": wall_s, "nodes": nodes, "run_dir": str(run_dir),
-              "completed": outcome == "finished" and clean and not missing, "stats": None, "cpu": None}
+              "completed": outcome == "finished" and clean and not missing, "stats": None, "cpu": None,
+              "opened": opened}
     if missing:
         result["outcome"] += f"; no time log from {missing}"
         return result
@@ -274,7 +278,8 @@ def run_point(args, pixels_across: int, rate_hz: float, duration_s: float, domai
     if baseline is not None:
         attach_baseline(point, baseline, sizes)
     node_lost = sum(n["lost"] for n in point["nodes"].values())
-    point["sustained"] = (loop_stats.sustained(point["stats"], node_lost, point["completed"], args.rate_tolerance)
+    point["sustained"] = (loop_stats.sustained(point["stats"], node_lost, point["completed"], args.rate_tolerance,
+                                               point["opened"])
                           if point["stats"] else (False, point["outcome"]))
     return point
 

@@ -280,8 +280,9 @@ def cpu_shares(sample_times_s, cpu_s: dict, start_s: float, end_s: float) -> dic
             "window_s": float(span_s)}
 
 
-def sustained(stats: dict, node_lost: int, completed: bool, rate_tolerance: float = 0.01) -> tuple[bool, str]:
-    """Whether a run held its rate: no lost frame and the telescope kept the nominal rate.
+def sustained(stats: dict, node_lost: int, completed: bool, rate_tolerance: float = 0.01,
+              opened: str | None = None) -> tuple[bool, str]:
+    """Whether a run held its rate: no lost frame, the telescope kept the nominal rate, the loop stayed closed.
 
     Parameters
     ----------
@@ -294,6 +295,9 @@ def sustained(stats: dict, node_lost: int, completed: bool, rate_tolerance: floa
     rate_tolerance : float
         Relative shortfall of the achieved frame rate still accepted: an overloaded
         telescope timer skips ticks, which loses no frame but does not hold the rate.
+    opened : str, optional
+        The RTC's message when it opened the loop (``StatusMonitor.opened``): every later
+        frame is still answered, by a flat command, so nothing else shows it.
 
     Returns
     -------
@@ -308,6 +312,8 @@ def sustained(stats: dict, node_lost: int, completed: bool, rate_tolerance: floa
         reasons.append(f"{frames['lost']} lost, {frames['unanswered_at_stop']} unanswered at stop")
     if node_lost:
         reasons.append(f"nodes counted {node_lost} lost")
+    if opened:
+        reasons.append(f"the RTC opened the loop ({opened})")
     if achieved_hz is None:
         reasons.append("fewer than two frames")
     elif achieved_hz < (1.0 - rate_tolerance) * stats["rate_hz"]:

@@ -217,3 +217,6 @@ def test_sustained_needs_no_lost_frame_and_the_nominal_rate():
     ok, reason = loop_stats.sustained(slow, 0, True)
     assert not ok and "achieved" in reason
     assert not loop_stats.sustained(stats, 0, completed=False)[0]
+    # An opened loop answers every frame with a flat command: nothing is lost, nothing is corrected.
+    ok, reason = loop_stats.sustained(stats, 0, True, opened="loop opened at frame 5423: residual 1068.0 pm rms")
+    assert not ok and "the RTC opened the loop (loop opened at frame 5423" in reason
