@@ -4,6 +4,7 @@ Run::
 
     ./eclips exec python benchmarks/bench_lockstep.py            # the demo's configuration
     ./eclips exec python benchmarks/bench_lockstep.py --deployments 'composed;processes' --duration-s 2
+    ./eclips exec python benchmarks/bench_lockstep.py --deployments composed --rounds 5
 
 Each deployment runs the demo's loop (``eclips_loop`` with the RunSpec defaults:
 sample B, 1 kHz, 128 px grid, 64 px WFS, 10 modes, recorder on, lockstep) for
@@ -16,11 +17,17 @@ once the callbacks are taken out (the executor and the intra-process delivery
 that is not inside a callback). The recorded bytes of every topic that holds
 no wall-clock time (commands, full frames) are compared with the ``processes``
 deployment's, the reference of one process per node.
+
+With ``--rounds N`` the deployments run N times in turn, each round's bytes compared
+with that round's ``processes`` run, and the frames/s of each deployment are summed up
+as the least, the median and the most of its rounds: on a shared machine one run's
+figure can be off by a third.
 """
 from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import shutil
 import subprocess
 import sys
@@ -68,18 +75,40 @@ def read_bag(bag: Path) -> dict:
     return {"frames": frames, "frames_per_s": rate, "nodes": nodes, "bytes": data}
 
 
+def run_round(deployments: list[str], args, round_dir: Path) -> dict:
+    """Every deployment once; each result with its bytes compared to this round's ``processes`` run."""
+    results = {}
+    for i, deployment in enumerate(deployments):
+        outcome = run(deployment, args, round_dir / f"run{i}")
+        if outcome["exit"] != 0:
+            print(f"{deployment}: exit {outcome['exit']}\n{outcome['output'][-3000:]}", flush=True)
+            continue
+        results[deployment] = {**outcome, **read_bag(outcome["bag"])}
+        print(f"  {deployment}: {results[deployment]['frames_per_s']:.0f} frames/s", flush=True)
+    reference = results.get("processes")
+    for deployment, r in results.items():
+        r["same"] = "reference" if deployment == "processes" else (
+            "-" if reference is None else ("yes" if r["bytes"] == reference["bytes"] else "NO"))
+    for r in results.values():
+        del r["bytes"]   # up to 100 MB a run: a round's verdicts are all the later rounds need
+    return results
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--deployments", default="composed;processes;telescope,wfs|rtc,dm",
                         help="deployments separated by ';' (groups as in --deployment of eclips_loop, "
                              "e.g. 'telescope,wfs|rtc,dm')")
     parser.add_argument("--duration-s", type=float, default=5.0, help="simulated time of each run")
+    parser.add_argument("--rounds", type=int, default=1, help="runs of every deployment, in turn")
     parser.add_argument("--grid-size-px", type=int, default=128)
     parser.add_argument("--pixels-across", type=int, default=64)
     parser.add_argument("--work-dir", type=Path, default=Path("runs/bench_lockstep"))
     parser.add_argument("--bags-dir", type=Path, default=Path("bags"))
     parser.add_argument("--cache-dir", type=Path, default=Path("runs/cache"))
     args = parser.parse_args(argv)
+    if args.rounds < 1:
+        parser.error(f"--rounds must be >= 1, got {args.rounds}")
     deployments = [d.strip() for d in args.deployments.split(";") if d.strip()]
     if "processes" not in deployments:
         deployments.append("processes")     # the reference of the byte comparison
@@ -87,30 +116,32 @@ def main(argv=None) -> int:
     print(f"bench_lockstep: {', '.join(deployments)}; {args.duration_s:g} s at {RATE_HZ:g} Hz, grid "
           f"{args.grid_size_px} px, WFS {args.pixels_across} px, recorder on; load average "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores", flush=True)
-    results = {}
-    for i, deployment in enumerate(deployments):
-        outcome = run(deployment, args, args.work_dir / f"run{i}")
-        if outcome["exit"] != 0:
-            print(f"{deployment}: exit {outcome['exit']}\n{outcome['output'][-3000:]}", flush=True)
-            continue
-        results[deployment] = {**outcome, **read_bag(outcome["bag"])}
-        print(f"  {deployment}: {results[deployment]['frames_per_s']:.0f} frames/s", flush=True)
-    reference = results.get("processes")
-    print(f"\n{'deployment':<26}{'frames/s':>9}{'frames':>8}  {'same bytes as processes':<24}"
+    rounds = []
+    for number in range(args.rounds):
+        if args.rounds > 1:
+            print(f"round {number + 1} of {args.rounds}", flush=True)
+        rounds.append(run_round(deployments, args, args.work_dir / f"round{number}"))
+    print(f"\n{'round':<6}{'deployment':<26}{'frames/s':>9}{'frames':>8}  {'same bytes as processes':<24}"
           f"callback ms per frame, mean (max): telescope / wfs / rtc / dm; composed: rest of the period [ms]")
-    for deployment, r in results.items():
-        same = "reference" if deployment == "processes" else (
-            "-" if reference is None else ("yes" if r["bytes"] == reference["bytes"] else "NO"))
-        nodes = r["nodes"]
-        calls = " / ".join(f"{nodes[n]['mean_ms']:.3f} ({nodes[n]['max_ms']:.1f})" if n in nodes else "-"
-                           for n in ("telescope", "wfs", "rtc", "dm"))
-        rest = ""
-        if deployment == "composed" and r["frames_per_s"]:
-            # One thread runs every callback: the rest of the period is the executor's and the transport's.
-            rest = f"; {1e3 / r['frames_per_s'] - sum(n['mean_ms'] for n in nodes.values()):.3f}"
-        print(f"{deployment:<26}{r['frames_per_s']:>9.0f}{r['frames']:>8}  {same:<24}{calls}{rest}")
-    ok = all(r["bytes"] == reference["bytes"] for r in results.values()) if reference else False
-    return 0 if ok and len(results) == len(deployments) else 1
+    for number, results in enumerate(rounds, start=1):
+        for deployment, r in results.items():
+            nodes = r["nodes"]
+            calls = " / ".join(f"{nodes[n]['mean_ms']:.3f} ({nodes[n]['max_ms']:.1f})" if n in nodes else "-"
+                               for n in ("telescope", "wfs", "rtc", "dm"))
+            rest = ""
+            if deployment == "composed" and r["frames_per_s"]:
+                # One thread runs every callback: the rest of the period is the executor's and the transport's.
+                rest = f"; {1e3 / r['frames_per_s'] - sum(n['mean_ms'] for n in nodes.values()):.3f}"
+            print(f"{number:<6}{deployment:<26}{r['frames_per_s']:>9.0f}{r['frames']:>8}  {r['same']:<24}{calls}{rest}")
+    if args.rounds > 1:
+        print(f"\n{'deployment':<26}frames/s over {args.rounds} rounds: least / median / most")
+        for deployment in deployments:
+            rates = [results[deployment]["frames_per_s"] for results in rounds if deployment in results]
+            if rates:
+                print(f"{deployment:<26}{min(rates):.0f} / {statistics.median(rates):.0f} / {max(rates):.0f}")
+    complete = all(len(results) == len(deployments) for results in rounds)
+    same = all(r["same"] in ("yes", "reference") for results in rounds for r in results.values())
+    return 0 if complete and same else 1
 
 
 if __name__ == "__main__":
