@@ -6,14 +6,18 @@ Run::
     ./eclips exec python benchmarks/bench_frame_compute.py --frames 500 --pixels-across 32
 
 The objects are built as the nodes build them (telescope replay of the sample B
-bag, fast ZWFS behind a 64 px camera, the bag's PCA basis, the 64x64-actuator
-DM driven on the first 10 modes, an RTC with integrators on a calibration of
-every basis mode) and one closed loop runs in lockstep order: telescope frame,
-WFS exposure, ground-truth projection, RTC estimate and control, DM OPD. The
-same loop runs through ``Baseline`` (the per-frame path of commit a0d63fd,
-reproduced below from the objects' data) and through the current code, in
-alternating rounds; each stage is timed per frame after a warm-up, and the
-images, truths and estimates of the two are compared frame by frame.
+bag in the telescope node's blocks of frames, fast ZWFS behind a 64 px camera, the
+bag's PCA basis, the 64x64-actuator DM driven on the first 10 modes, an RTC with
+integrators on a calibration of every basis mode) and one closed loop runs in
+lockstep order: telescope frame, WFS exposure, ground truth, RTC estimate and
+control, DM OPD. The same loop runs through ``Baseline`` (the per-frame path of
+commit a0d63fd, reproduced below from the objects' data) and through the nodes'
+current calls (``Current``), in alternating rounds; each stage is timed per frame
+after a warm-up, and the images, truths and estimates of the two are compared
+frame by frame. The ground truth is each path's own: the baseline projects the
+frame's OPD and residual maps on every basis mode; the nodes take the frame's
+projection from the telescope's coefficients (a 40 x 40 product) and subtract the
+exposure's mean of the DM states' modal truths.
 
 Grid sizes other than 128 px replay a synthetic sample B series (the bag is 128 px).
 """
@@ -36,6 +40,7 @@ from eclips_disturbance.pca import PcaBasis, pca  # noqa: E402
 from eclips_disturbance.pupil import make_luvoir_a_pupil  # noqa: E402
 from eclips_disturbance.replay import TelescopeSource  # noqa: E402
 from eclips_disturbance.synthetic import generate_sample, sample_basis_id  # noqa: E402
+from eclips_disturbance.telescope_node import PARAMS as TELESCOPE_PARAMS  # noqa: E402
 from eclips_dm.dm import DeformableMirror, ModalDm  # noqa: E402
 from eclips_dm.driver import DmDriver  # noqa: E402
 from eclips_dm.state import opd_of_shape, shape_of_command  # noqa: E402
@@ -50,11 +55,13 @@ BAG = Path(__file__).resolve().parents[1] / "bags" / "sample_b"
 STAGES = ("telescope", "wfs", "truth", "rtc", "dm")
 STAGE_NAMES = {"telescope": "telescope exposure-averaged OPD",
                "wfs": "WFS exposure (DM mean, ZWFS, binning, noise)",
-               "truth": "truth projection (2 maps, all modes)",
+               "truth": "ground truth (telescope's projection, DM truths)",
                "rtc": "RTC estimate + control",
                "dm": "DM command -> OPD"}
 DELAY_FRAMES = 1.5
 SEED = 1
+#: The telescope node's default: frames synthesised together.
+BLOCK_FRAMES = next(p.default for p in TELESCOPE_PARAMS if p.name == "synthesis_block_frames")
 
 
 class Loop:
@@ -68,17 +75,21 @@ class Loop:
         _, fast = make_zwfs_pair(pupil, dot_diameter_lod=1.06)
         self.detector = ZwfsDetector(fast, pixels_across, read_noise_e=1.0)
         self.exposure = ExposureModel(self.detector, magnitude_v, self.period_s, SEED)
-        # The baseline's telescope synthesises in float64, as the old code did.
+        # The baseline's telescope synthesises in float64 one frame at a time, as the old code did;
+        # the nodes' in float32, in blocks.
+        ways = (("float32", BLOCK_FRAMES), ("float64", 1))
         if grid_size_px == 128:
-            self.source, self.source_float64 = (TelescopeSource.from_bag(BAG, rate_hz, synthesis_dtype=dtype)
-                                                for dtype in ("float32", "float64"))
+            self.source, self.source_float64 = (
+                TelescopeSource.from_bag(BAG, rate_hz, synthesis_dtype=dtype, synthesis_block_frames=block)
+                for dtype, block in ways)
             self.basis = PcaBasis.load(BAG / "basis.npz")
         else:
             series = generate_sample("B", duration_s=2.0, grid_size_px=grid_size_px)
             self.basis = pca(series, basis_id=sample_basis_id("B"))
             self.source, self.source_float64 = (
-                TelescopeSource.from_series(series, rate_hz, basis=self.basis, synthesis_dtype=dtype)
-                for dtype in ("float32", "float64"))
+                TelescopeSource.from_series(series, rate_hz, basis=self.basis, synthesis_dtype=dtype,
+                                            synthesis_block_frames=block)
+                for dtype, block in ways)
         mirror = DeformableMirror(make_luvoir_a_pupil(grid_size_px), 64, 1e-6)
         self.driver = DmDriver(ModalDm(mirror, self.basis.modes_m[:num_modes]), DELAY_FRAMES,
                                self.period_s)
@@ -157,8 +168,8 @@ class Baseline:
         noisy[dim] += rng.poisson(mean_e[dim])
         return noisy, residual_m
 
-    def truth(self, maps_m: np.ndarray) -> np.ndarray:
-        return maps_m.reshape(*maps_m.shape[:-2], -1) @ self.projector
+    def truth(self, k: int, opd_m: np.ndarray, residual_m: np.ndarray, start_s: float, end_s: float) -> np.ndarray:
+        return np.stack([opd_m, residual_m]).reshape(2, -1) @ self.projector
 
     def estimate(self, image_e: np.ndarray) -> np.ndarray:
         rtc = self.loop.rtc
@@ -186,6 +197,10 @@ class Current:
 
     def __init__(self, loop: Loop):
         self.loop = loop
+        # The telescope node's projection of a frame from its coefficients, and the WFS node's
+        # modal truth of a DM state (eclips_wfs.wfs_node).
+        self.projection = loop.source.projection_onto(loop.basis)
+        self.dm_modal_truth = loop.basis.project(loop.driver.modal_dm.fitted_opd_m, remove_mean=False).T
         self.reset()
 
     def reset(self) -> None:
@@ -193,25 +208,37 @@ class Current:
         exposure = self.loop.exposure
         n = self.loop.detector.model.grid_size_px
         exposure.dm = DmHistory(np.zeros((n, n)))
-        self.dm_add = exposure.dm.add
-        self.dm_discard_before = exposure.dm.discard_before
+        self.dm_truths = DmHistory(np.zeros(self.loop.basis.num_modes))
+        self.shape = None
 
     def telescope(self, k: int) -> np.ndarray:
-        return self.loop.source.exposure_averaged_opd_m(k, self.loop.period_s)
+        return self.loop.source.frame_opd_m(k, self.loop.period_s)
 
     def expose(self, k: int, opd_m: np.ndarray, start_s: float, end_s: float):
         result = self.loop.exposure.expose(k, opd_m, start_s, end_s)
         return result.image_e, result.residual_opd_m
 
-    def truth(self, maps_m: np.ndarray) -> np.ndarray:
-        return self.loop.basis.project(maps_m, remove_mean=False)
+    def dm_discard_before(self, time_s: float) -> None:
+        self.loop.exposure.dm.discard_before(time_s)
+
+    def truth(self, k: int, opd_m: np.ndarray, residual_m: np.ndarray, start_s: float, end_s: float) -> np.ndarray:
+        disturbance_m = self.loop.source.coefficients(k, self.loop.period_s) @ self.projection[0] + self.projection[1]
+        truths_m = np.stack([disturbance_m, disturbance_m - self.dm_truths.mean_opd_m(start_s, end_s)])
+        self.dm_truths.discard_before(end_s)
+        return truths_m
 
     def estimate(self, image_e: np.ndarray) -> np.ndarray:
         return self.loop.rtc.estimate(image_e)
 
     def dm(self, command_m: np.ndarray) -> np.ndarray:
-        shape = shape_of_command(self.loop.driver.modal_dm, command_m)
-        return opd_of_shape(self.loop.driver.modal_dm, shape.modal_m, shape.actuators_m)
+        self.shape = shape_of_command(self.loop.driver.modal_dm, command_m)
+        return opd_of_shape(self.loop.driver.modal_dm, self.shape.modal_m, self.shape.actuators_m)
+
+    def dm_add(self, time_s: float, opd_m: np.ndarray) -> None:
+        self.loop.exposure.dm.add(time_s, opd_m)
+        shape = self.shape
+        self.dm_truths.add(time_s, self.dm_modal_truth @ shape.modal_m if not shape.clipped
+                           else self.loop.basis.project(opd_m, remove_mean=False))
 
 
 def run_loop(path, loop: Loop, frames: int, warmup: int, keep: int):
@@ -234,7 +261,7 @@ def run_loop(path, loop: Loop, frames: int, warmup: int, keep: int):
         image_e, residual_m = path.expose(k, opd_m, start_s, end_s)
         path.dm_discard_before(end_s)
         t2 = clock()
-        truths_m = path.truth(np.stack([opd_m, residual_m]))
+        truths_m = path.truth(k + 1, opd_m, residual_m, start_s, end_s)
         t3 = clock()
         estimate_m = path.estimate(image_e)
         command_m = loop.rtc.control(estimate_m)
@@ -259,8 +286,9 @@ def compare(before, after) -> dict[str, float]:
     return out
 
 
-def print_table(before_s: np.ndarray, after_s: np.ndarray, extra_rows) -> None:
-    head = f"{'stage':<46} {'before med':>10} {'p99':>8} {'after med':>10} {'p99':>8} {'speed-up':>8}"
+def print_table(before_s: np.ndarray, after_s: np.ndarray) -> None:
+    head = (f"{'stage':<50} {'before med':>10} {'mean':>7} {'p99':>7} {'after med':>10} {'mean':>7} {'p99':>7} "
+            f"{'speed-up (mean)':>15}")
     print(head)
     print("-" * len(head))
     rows = [(STAGE_NAMES[s], before_s[:, i], after_s[:, i]) for i, s in enumerate(STAGES)]
@@ -268,23 +296,12 @@ def print_table(before_s: np.ndarray, after_s: np.ndarray, extra_rows) -> None:
     for name, b, a in rows:
         if name == "TOTAL per frame":
             print("-" * len(head))
-        bm, am = np.median(b) * 1e3, np.median(a) * 1e3
-        print(f"{name:<46} {bm:10.3f} {np.percentile(b, 99) * 1e3:8.3f} {am:10.3f} "
-              f"{np.percentile(a, 99) * 1e3:8.3f} {bm / am:7.1f}x")
-    for name, a in extra_rows:
-        print(f"{name:<46} {'':>10} {'':>8} {np.median(a) * 1e3:10.3f} {np.percentile(a, 99) * 1e3:8.3f}")
-    print("(milliseconds; medians and 99th percentiles over the timed frames; the TOTAL row is "
+        print(f"{name:<50} {np.median(b) * 1e3:10.3f} {b.mean() * 1e3:7.3f} {np.percentile(b, 99) * 1e3:7.3f} "
+              f"{np.median(a) * 1e3:10.3f} {a.mean() * 1e3:7.3f} {np.percentile(a, 99) * 1e3:7.3f} "
+              f"{b.mean() / a.mean():14.1f}x")
+    # The telescope pays for a block of frames on the block's first: its median hides that, its mean not.
+    print("(milliseconds; medians, means and 99th percentiles over the timed frames; the TOTAL row is "
           "the per-frame sum of the stages)")
-
-
-def time_calls(func, frames: int) -> np.ndarray:
-    clock = time.perf_counter
-    out = np.empty(frames)
-    for i in range(frames):
-        t0 = clock()
-        func()
-        out[i] = clock() - t0
-    return out
 
 
 def main(argv=None) -> int:
@@ -324,15 +341,11 @@ def main(argv=None) -> int:
     before_s = np.concatenate([times for times, _ in runs["before"]])
     after_s = np.concatenate([times for times, _ in runs["after"]])
     before_out, after_out = runs["before"][0][1], runs["after"][0][1]
-    maps_m = np.stack([loop.source.exposure_averaged_opd_m(1, loop.period_s)] * 2)
-    extra = [(f"  (option) truth projection, first {args.num_modes} modes",
-              time_calls(lambda: loop.basis.project(maps_m, remove_mean=False,
-                                                    num_modes=args.num_modes), args.frames))]
     print()
-    print_table(before_s, after_s, extra)
-    total_ms = np.median(after_s.sum(axis=1)) * 1e3
-    print(f"\nafter: {total_ms:.3f} ms a frame, {1e3 / total_ms:.0f} frames/s of physics "
-          f"(before {np.median(before_s.sum(axis=1)) * 1e3:.3f} ms)")
+    print_table(before_s, after_s)
+    total_ms = after_s.sum(axis=1).mean() * 1e3
+    print(f"\nafter: {total_ms:.3f} ms a frame (mean), {1e3 / total_ms:.0f} frames/s of physics "
+          f"(before {before_s.sum(axis=1).mean() * 1e3:.3f} ms)")
     diffs = compare(before_out, after_out)
     print("largest difference after vs before over the first "
           f"{args.keep} frames, relative to the largest value: "
