@@ -218,9 +218,10 @@ class RtcNode(LoopNode):
             span = update.bank.settling_frames(self.telemetry.loop)
             try:
                 self.rtc.swap_controllers(update.bank, self.telemetry.pol_m(span))
-                self._set_frame_age_limit(update.bank)
             except ValueError as exc:
                 refused = f"at the swap: {exc}"
+            else:
+                self._set_frame_age_limit(update.bank)
         if update.bank is None or refused:
             self.controller_updates_refused += 1
             message = f"{what} refused: {refused}; the controllers in use stay"
