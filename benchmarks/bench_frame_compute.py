@@ -48,7 +48,7 @@ from eclips_rtc.rtc import ControllerSet, ModalRtc  # noqa: E402
 from eclips_rtc.transfer import LoopModel  # noqa: E402
 from eclips_wfs.calibrate import calibrate_basis  # noqa: E402
 from eclips_wfs.detector import GAUSSIAN_PHOTON_THRESHOLD_E, ZwfsDetector  # noqa: E402
-from eclips_wfs.sensor import DmHistory, ExposureModel  # noqa: E402
+from eclips_wfs.sensor import DmHistory, DmTruth, ExposureModel  # noqa: E402
 from eclips_wfs.zwfs import make_zwfs_pair  # noqa: E402
 
 BAG = Path(__file__).resolve().parents[1] / "bags" / "sample_b"
@@ -198,9 +198,9 @@ class Current:
     def __init__(self, loop: Loop):
         self.loop = loop
         # The telescope node's projection of a frame from its coefficients, and the WFS node's
-        # modal truth of a DM state (eclips_wfs.wfs_node).
+        # truth of a DM state.
         self.projection = loop.source.projection_onto(loop.basis)
-        self.dm_modal_truth = loop.basis.project(loop.driver.modal_dm.fitted_opd_m, remove_mean=False).T
+        self.dm_truth = DmTruth(loop.basis, loop.driver.modal_dm.fitted_opd_m)
         self.reset()
 
     def reset(self) -> None:
@@ -236,9 +236,7 @@ class Current:
 
     def dm_add(self, time_s: float, opd_m: np.ndarray) -> None:
         self.loop.exposure.dm.add(time_s, opd_m)
-        shape = self.shape
-        self.dm_truths.add(time_s, self.dm_modal_truth @ shape.modal_m if not shape.clipped
-                           else self.loop.basis.project(opd_m, remove_mean=False))
+        self.dm_truths.add(time_s, self.dm_truth.of_state(self.shape.modal_m, self.shape.actuators_m, opd_m))
 
 
 def run_loop(path, loop: Loop, frames: int, warmup: int, keep: int):

@@ -12,7 +12,7 @@ from eclips_disturbance.synthetic import generate_sample
 from eclips_dm.dm import DeformableMirror, ModalDm
 from eclips_dm.state import opd_of_shape, shape_of_command
 from eclips_wfs.detector import GAUSSIAN_PHOTON_THRESHOLD_E, ZwfsDetector
-from eclips_wfs.sensor import DmHistory, ExposureModel
+from eclips_wfs.sensor import DmHistory, DmTruth, ExposureModel
 from eclips_wfs.zwfs import _SERIES_MAX_ABS_RAD, FastZwfs, _sine_and_versine
 
 WAVELENGTH_M = 545e-9
@@ -323,3 +323,22 @@ def test_the_precision_benchmark_measures_a_modal_bag_and_refuses_a_pixel_one(tm
     assert refused.value.code == 2 and "not a modal bag" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         bench.main(["--bag", str(modal), "--frame-step", "0"])
+
+
+def test_a_dm_state_s_truth_is_its_map_s_projection(basis):
+    """Linear in the modal command while no stroke is clipped; the map's own projection when one is."""
+    modal_dm = ModalDm(DeformableMirror(make_luvoir_a_pupil(basis.mask.shape[0]), 16, stroke_m=1e-6),
+                       basis.modes_m[:4])
+    truth = DmTruth(basis, modal_dm.fitted_opd_m)
+    command_m = 1e-9 * np.array([1.0, -2.0, 0.5, 3.0])
+    shape = shape_of_command(modal_dm, command_m)
+    opd_m = opd_of_shape(modal_dm, shape.modal_m, shape.actuators_m)
+    expected = basis.project(opd_m, remove_mean=False)
+    for actuators_m in (shape.actuators_m, np.zeros(0)):   # None from the DM, empty from a DmState
+        np.testing.assert_allclose(truth.of_state(shape.modal_m, actuators_m, opd_m), expected,
+                                   rtol=0, atol=1e-9 * np.abs(expected).max())
+    clipped = shape_of_command(modal_dm, command_m * 1e4)
+    assert clipped.clipped
+    clipped_opd_m = opd_of_shape(modal_dm, clipped.modal_m, clipped.actuators_m)
+    np.testing.assert_array_equal(truth.of_state(clipped.modal_m, clipped.actuators_m, clipped_opd_m),
+                                  basis.project(clipped_opd_m, remove_mean=False))

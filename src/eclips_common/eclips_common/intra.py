@@ -37,8 +37,9 @@ Rules, the same whatever the topic:
   telescope before its publish of frame k returns. So the telescope publishes
   ``lockstep_frames_per_task`` frames (8) per executor task
   (:meth:`eclips_common.node.LoopNode.post`) and posts the next task, and the
-  executor runs its timers, the status and a stop request between tasks. The series, and every byte recorded, stay those of
-  the DDS deployments (``tests/test_deployments.py``).
+  executor runs its timers, the status and a stop request between tasks. The
+  series, and every byte recorded, stay those of the DDS deployments
+  (``tests/test_deployments.py``).
 """
 from __future__ import annotations
 

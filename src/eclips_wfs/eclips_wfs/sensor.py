@@ -77,6 +77,33 @@ class DmHistory:
         return len(self._states)
 
 
+class DmTruth:
+    """The ground truth of a DM state: its OPD's projection on the basis (remove_mean off).
+
+    The truth of the residual is the telescope's projection minus the DM's. The DM's is
+    linear in its modal command (basis coefficients per mode, (K, num_modes)), and its
+    exposure mean weights the states as the OPD's does: a history of projections beside
+    the history of maps costs 40 x 10 a state instead of 40 x 11k a frame.
+
+    Parameters
+    ----------
+    basis : PcaBasis
+    fitted_opd_m : ndarray (num_modes, n, n)
+        OPD of each DM mode as the mirror fits it (``ModalDm.fitted_opd_m``).
+    """
+
+    def __init__(self, basis, fitted_opd_m: np.ndarray):
+        self.basis = basis
+        self.modal_truth_m = basis.project(fitted_opd_m, remove_mean=False).T
+
+    def of_state(self, modal_m: np.ndarray, actuators_m: np.ndarray | None, opd_m: np.ndarray) -> np.ndarray:
+        """Projection (K,) of a state of OPD ``opd_m``; clipped strokes (``actuators_m`` not empty)
+        break the linearity, and the map is projected then."""
+        if actuators_m is None or len(actuators_m) == 0:
+            return self.modal_truth_m @ modal_m
+        return self.basis.project(opd_m, remove_mean=False)
+
+
 def last_command_affecting(frame_index: int, delay_frames: float) -> int:
     """Index of the last WFS frame whose command lands inside exposure ``frame_index``.
 

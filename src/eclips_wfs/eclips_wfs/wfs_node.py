@@ -38,7 +38,7 @@ from eclips_dm.state import make_modal_dm, opd_of_shape
 from eclips_msgs.msg import DmState, OpdFrame, WfsFrame
 
 from .detector import ZwfsDetector
-from .sensor import DmHistory, ExposureModel, last_command_affecting
+from .sensor import DmHistory, DmTruth, ExposureModel, last_command_affecting
 from .zwfs import DEFAULT_DOT_DIAMETER_LOD, make_zwfs_pair
 
 # DM states kept before the latest one when no exposure consumes them [s].
@@ -83,11 +83,7 @@ class WfsNode(LoopNode):
                 raise ParameterError(self.get_name(), "num_modes", f"is {p['num_modes']}, the basis has "
                                      f"{self.basis.num_modes}")
             self.dm_model = make_modal_dm(self.basis.modes_m[:p["num_modes"]], p["num_actuators_across"])
-            # The truth of the residual is the telescope's projection minus the DM's. The DM's
-            # is linear in its modal command (basis coefficients per mode, (K, num_modes)), and
-            # its exposure mean weights the states as the OPD's does: a history of projections
-            # beside the history of maps costs 40 x 10 a state instead of 40 x 11k a frame.
-            self.dm_modal_truth = self.basis.project(self.dm_model.fitted_opd_m, remove_mean=False).T
+            self.dm_truth = DmTruth(self.basis, self.dm_model.fitted_opd_m)
             self.dm_truths = DmHistory(np.zeros(self.basis.num_modes))
         self.pending: dict[int, dict] = {}
         self.next_frame = 0
@@ -128,8 +124,7 @@ class WfsNode(LoopNode):
             modal_m = from_float64_field(state["modal_m"], (self.dm_model.num_modes,), name="DmState.modal_m")
             actuators_m = from_float64_field(state["actuators_m"], name="DmState.actuators_m")
             opd_m = opd_of_shape(self.dm_model, modal_m, actuators_m)
-            truth_m = (self.dm_modal_truth @ modal_m if actuators_m.size == 0
-                       else self.basis.project(opd_m, remove_mean=False))
+            truth_m = self.dm_truth.of_state(modal_m, actuators_m, opd_m)
             self.exposure.dm.add(state["applied_time_s"], opd_m)
             self.dm_truths.add(state["applied_time_s"], truth_m)
         except ValueError as exc:
