@@ -48,7 +48,7 @@ from eclips_rtc.rtc import ControllerSet, ModalRtc  # noqa: E402
 from eclips_rtc.transfer import LoopModel  # noqa: E402
 from eclips_wfs.calibrate import calibrate_basis  # noqa: E402
 from eclips_wfs.detector import GAUSSIAN_PHOTON_THRESHOLD_E, ZwfsDetector  # noqa: E402
-from eclips_wfs.sensor import DmHistory, DmTruth, ExposureModel  # noqa: E402
+from eclips_wfs.sensor import DmHistory, DmTruth, ExposureModel, ModalDmHistory  # noqa: E402
 from eclips_wfs.zwfs import make_zwfs_pair  # noqa: E402
 
 BAG = Path(__file__).resolve().parents[1] / "bags" / "sample_b"
@@ -205,9 +205,7 @@ class Current:
 
     def reset(self) -> None:
         """A flat DM since forever."""
-        exposure = self.loop.exposure
-        n = self.loop.detector.model.grid_size_px
-        exposure.dm = DmHistory(np.zeros((n, n)))
+        self.loop.exposure.dm = ModalDmHistory(self.loop.driver.modal_dm)
         self.dm_truths = DmHistory(np.zeros(self.loop.basis.num_modes))
         self.shape = None
 
@@ -230,12 +228,15 @@ class Current:
     def estimate(self, image_e: np.ndarray) -> np.ndarray:
         return self.loop.rtc.estimate(image_e)
 
-    def dm(self, command_m: np.ndarray) -> np.ndarray:
+    def dm(self, command_m: np.ndarray) -> np.ndarray | None:
+        """The WFS node's map of the state: only of clipped strokes (ModalDmHistory)."""
         self.shape = shape_of_command(self.loop.driver.modal_dm, command_m)
+        if self.shape.actuators_m is None:
+            return None
         return opd_of_shape(self.loop.driver.modal_dm, self.shape.modal_m, self.shape.actuators_m)
 
-    def dm_add(self, time_s: float, opd_m: np.ndarray) -> None:
-        self.loop.exposure.dm.add(time_s, opd_m)
+    def dm_add(self, time_s: float, opd_m: np.ndarray | None) -> None:
+        self.loop.exposure.dm.add(time_s, self.shape.modal_m, opd_m)
         self.dm_truths.add(time_s, self.dm_truth.of_state(self.shape.modal_m, self.shape.actuators_m, opd_m))
 
 

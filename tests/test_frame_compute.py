@@ -12,7 +12,7 @@ from eclips_disturbance.synthetic import generate_sample
 from eclips_dm.dm import DeformableMirror, ModalDm
 from eclips_dm.state import opd_of_shape, shape_of_command
 from eclips_wfs.detector import GAUSSIAN_PHOTON_THRESHOLD_E, ZwfsDetector
-from eclips_wfs.sensor import DmHistory, DmTruth, ExposureModel
+from eclips_wfs.sensor import DmHistory, DmTruth, ExposureModel, ModalDmHistory
 from eclips_wfs.zwfs import _SERIES_MAX_ABS_RAD, FastZwfs, _sine_and_versine
 
 WAVELENGTH_M = 545e-9
@@ -342,3 +342,38 @@ def test_a_dm_state_s_truth_is_its_map_s_projection(basis):
     clipped_opd_m = opd_of_shape(modal_dm, clipped.modal_m, clipped.actuators_m)
     np.testing.assert_array_equal(truth.of_state(clipped.modal_m, clipped.actuators_m, clipped_opd_m),
                                   basis.project(clipped_opd_m, remove_mean=False))
+
+
+def test_a_modal_dm_history_s_mean_is_the_weighted_sum_of_its_states_maps(basis):
+    """The map of the mean command, plus the clipped states' maps, against each state's map weighted."""
+    modal_dm = ModalDm(DeformableMirror(make_luvoir_a_pupil(basis.mask.shape[0]), 16, stroke_m=1e-6),
+                       basis.modes_m[:4])
+    history = ModalDmHistory(modal_dm)
+    commands_m = 1e-9 * np.random.default_rng(8).standard_normal((3, 4))
+    commands_m[1] *= 1e4                                  # the second state's strokes clip
+    maps = []
+    for t_s, command_m in zip((0.0, 1.25, 1.5), commands_m):
+        shape = shape_of_command(modal_dm, command_m)
+        opd_m = opd_of_shape(modal_dm, shape.modal_m, shape.actuators_m)
+        history.add(t_s, shape.modal_m, None if shape.actuators_m is None else opd_m)
+        maps.append(opd_m)
+    assert shape_of_command(modal_dm, commands_m[1]).clipped
+    ref = 0.25 * maps[0] + 0.25 * maps[1] + 0.5 * maps[2]
+    mean_m = history.mean_opd_m(1.0, 2.0)
+    np.testing.assert_allclose(mean_m, ref, rtol=0, atol=1e-14 * np.abs(ref).max())
+    np.testing.assert_allclose(history.mean_opd_m(1.5, 1.6), maps[2], rtol=0, atol=1e-14 * np.abs(maps[2]).max())
+    np.testing.assert_array_equal(history.mean_opd_m(-2.0, -1.0), np.zeros(basis.mask.shape))
+    mean_m += 1.0                                          # a new array each time: the history is untouched
+    np.testing.assert_allclose(history.mean_opd_m(1.0, 2.0), ref, rtol=0, atol=1e-14 * np.abs(ref).max())
+    history.discard_before(1.4)
+    assert len(history) == 2
+    np.testing.assert_allclose(history.mean_opd_m(1.3, 1.7), 0.5 * maps[1] + 0.5 * maps[2],
+                               rtol=0, atol=1e-14 * np.abs(ref).max())
+    with pytest.raises(ValueError, match="out of order"):
+        history.add(1.0, commands_m[0])
+    with pytest.raises(ValueError, match="4 modes"):
+        history.add(2.0, np.zeros(5))
+    with pytest.raises(ValueError, match="DM OPD shape"):
+        history.add(2.0, commands_m[0], np.zeros((8, 8)))
+    with pytest.raises(ValueError, match="empty"):
+        history.mean_opd_m(2.0, 2.0)

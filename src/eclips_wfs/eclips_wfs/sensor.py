@@ -12,15 +12,48 @@ from __future__ import annotations
 
 import bisect
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from .detector import ZwfsDetector
 
 
-class DmHistory:
-    """DM OPD states and the time each was applied.
+class _TimedStates:
+    """States and the time each was applied; the weight of each over a window (the time it was held)."""
+
+    def __init__(self, initial_state):
+        self._times_s = [-math.inf]
+        self._states = [initial_state]
+
+    def _append(self, applied_time_s: float, state) -> None:
+        if applied_time_s < self._times_s[-1]:
+            raise ValueError(f"DM state applied at {applied_time_s} s arrived after one applied "
+                             f"at {self._times_s[-1]} s (out of order)")
+        self._times_s.append(applied_time_s)
+        self._states.append(state)
+
+    def _held(self, start_s: float, end_s: float) -> list:
+        """(state, weight) of each state held during ``[start_s, end_s)``, the weights summing to 1."""
+        if not end_s > start_s:
+            raise ValueError(f"window [{start_s}, {end_s}) is empty")
+        times = self._times_s + [math.inf]
+        held = [(state, min(times[i + 1], end_s) - max(times[i], start_s))
+                for i, state in enumerate(self._states)]
+        return [(state, held_s / (end_s - start_s)) for state, held_s in held if held_s > 0]
+
+    def discard_before(self, time_s: float) -> None:
+        """Forget states replaced before ``time_s`` (keeps the one held at ``time_s``)."""
+        # bisect, not np.searchsorted: that converts the whole list to an array each call.
+        keep = max(0, bisect.bisect_right(self._times_s, time_s) - 1)
+        del self._times_s[:keep], self._states[:keep]
+
+    def __len__(self) -> int:
+        return len(self._states)
+
+
+class DmHistory(_TimedStates):
+    """DM OPD states (or any arrays of one shape) and the time each was applied.
 
     Parameters
     ----------
@@ -29,8 +62,7 @@ class DmHistory:
     """
 
     def __init__(self, initial_opd_m: np.ndarray):
-        self._times_s = [-math.inf]
-        self._states = [np.asarray(initial_opd_m, dtype=float)]
+        super().__init__(np.asarray(initial_opd_m, dtype=float))
         self._scratch = np.empty_like(self._states[0])
 
     def add(self, applied_time_s: float, opd_m: np.ndarray) -> None:
@@ -41,22 +73,13 @@ class DmHistory:
         ValueError
             If the time is earlier than the last state's or the shape differs.
         """
-        if applied_time_s < self._times_s[-1]:
-            raise ValueError(f"DM state applied at {applied_time_s} s arrived after one applied "
-                             f"at {self._times_s[-1]} s (out of order)")
         if opd_m.shape != self._states[0].shape:
             raise ValueError(f"DM OPD shape {opd_m.shape} differs from {self._states[0].shape}")
-        self._times_s.append(applied_time_s)
-        self._states.append(opd_m)
+        self._append(applied_time_s, opd_m)
 
     def mean_opd_m(self, start_s: float, end_s: float) -> np.ndarray:
         """Time-weighted mean DM OPD over ``[start_s, end_s)``."""
-        if not end_s > start_s:
-            raise ValueError(f"window [{start_s}, {end_s}) is empty")
-        times = self._times_s + [math.inf]
-        held = [(state, min(times[i + 1], end_s) - max(times[i], start_s))
-                for i, state in enumerate(self._states)]
-        weighted = [(state, held_s / (end_s - start_s)) for state, held_s in held if held_s > 0]
+        weighted = self._held(start_s, end_s)
         mean = np.zeros_like(self._states[0]) if not weighted else np.empty_like(self._states[0])
         # The first weighted state starts the sum (what 0 + w s gives), the others go
         # through one preallocated buffer instead of a new temporary each.
@@ -67,14 +90,52 @@ class DmHistory:
                 mean += np.multiply(state, weight, out=self._scratch)
         return mean
 
-    def discard_before(self, time_s: float) -> None:
-        """Forget states replaced before ``time_s`` (keeps the one held at ``time_s``)."""
-        # bisect, not np.searchsorted: that converts the whole list to an array each call.
-        keep = max(0, bisect.bisect_right(self._times_s, time_s) - 1)
-        del self._times_s[:keep], self._states[:keep]
 
-    def __len__(self) -> int:
-        return len(self._states)
+class ModalDmHistory(_TimedStates):
+    """A modal DM's states and the time each was applied, as commands: an exposure's mean OPD is one map.
+
+    The OPD is linear in the modal command, so the time-weighted mean of the
+    states' maps is the map of their mean command: one (modes x pixels) product
+    an exposure, instead of one a state and the weighted sum of the maps. A
+    state whose strokes were clipped is no modal command: its map is kept and
+    added with its weight.
+
+    Parameters
+    ----------
+    modal_dm : ModalDm
+        The DM's model (``eclips_dm.dm.ModalDm``); a flat DM is held before the first state.
+    """
+
+    def __init__(self, modal_dm):
+        self._opd_of_command_m = modal_dm.opd_m
+        self.num_modes = modal_dm.num_modes
+        self.shape = modal_dm.fitted_opd_m.shape[1:]
+        super().__init__((np.zeros(self.num_modes), None))
+
+    def add(self, applied_time_s: float, modal_m: np.ndarray, clipped_opd_m: np.ndarray | None = None) -> None:
+        """Record the DM's state from ``applied_time_s``: its modal command, and its map if clipped.
+
+        Raises
+        ------
+        ValueError
+            If the time is earlier than the last state's, or a size differs from the model's.
+        """
+        if modal_m.shape != (self.num_modes,):
+            raise ValueError(f"DM command of shape {modal_m.shape}, the DM model has {self.num_modes} modes")
+        if clipped_opd_m is not None and clipped_opd_m.shape != self.shape:
+            raise ValueError(f"DM OPD shape {clipped_opd_m.shape} differs from {self.shape}")
+        self._append(applied_time_s, (modal_m, clipped_opd_m))
+
+    def mean_opd_m(self, start_s: float, end_s: float) -> np.ndarray:
+        """Time-weighted mean DM OPD (n, n) over ``[start_s, end_s)``, a new array."""
+        weighted = self._held(start_s, end_s)
+        command_m = sum((weight * modal_m for (modal_m, opd_m), weight in weighted if opd_m is None),
+                        np.zeros(self.num_modes))
+        mean = self._opd_of_command_m(command_m)
+        for (_, opd_m), weight in weighted:
+            if opd_m is not None:
+                mean += weight * opd_m
+        return mean
 
 
 class DmTruth:
@@ -96,9 +157,10 @@ class DmTruth:
         self.basis = basis
         self.modal_truth_m = basis.project(fitted_opd_m, remove_mean=False).T
 
-    def of_state(self, modal_m: np.ndarray, actuators_m: np.ndarray | None, opd_m: np.ndarray) -> np.ndarray:
+    def of_state(self, modal_m: np.ndarray, actuators_m: np.ndarray | None,
+                 opd_m: np.ndarray | None) -> np.ndarray:
         """Projection (K,) of a state of OPD ``opd_m``; clipped strokes (``actuators_m`` not empty)
-        break the linearity, and the map is projected then."""
+        break the linearity, and the map is projected then (``opd_m`` is needed only then)."""
         if actuators_m is None or len(actuators_m) == 0:
             return self.modal_truth_m @ modal_m
         return self.basis.project(opd_m, remove_mean=False)
@@ -133,17 +195,21 @@ class ExposureModel:
         Frame k's photon and read noise come from ``default_rng([seed, k])``: a
         frame's noise does not depend on what was computed before it, so runs are
         reproducible whatever the order frames are processed in.
+    dm : DmHistory or ModalDmHistory, optional
+        The DM's states over time (`ModalDmHistory` for a modal DM); a flat DM
+        if not given.
     """
 
     detector: ZwfsDetector
     magnitude_v: float
     exposure_s: float
     seed: int = 0
-    dm: DmHistory = field(init=False)
+    dm: DmHistory | ModalDmHistory | None = None
 
     def __post_init__(self):
-        n = self.detector.model.grid_size_px
-        self.dm = DmHistory(np.zeros((n, n)))
+        if self.dm is None:
+            n = self.detector.model.grid_size_px
+            self.dm = DmHistory(np.zeros((n, n)))
 
     def expose(self, frame_index: int, telescope_opd_m: np.ndarray,
                start_s: float, end_s: float) -> WfsFrameResult:

@@ -38,7 +38,7 @@ from eclips_dm.state import make_modal_dm, opd_of_shape
 from eclips_msgs.msg import DmState, OpdFrame, WfsFrame
 
 from .detector import ZwfsDetector
-from .sensor import DmHistory, DmTruth, ExposureModel, last_command_affecting
+from .sensor import DmHistory, DmTruth, ExposureModel, ModalDmHistory, last_command_affecting
 from .zwfs import DEFAULT_DOT_DIAMETER_LOD, make_zwfs_pair
 
 # DM states kept before the latest one when no exposure consumes them [s].
@@ -85,6 +85,7 @@ class WfsNode(LoopNode):
             self.dm_model = make_modal_dm(self.basis.modes_m[:p["num_modes"]], p["num_actuators_across"])
             self.dm_truth = DmTruth(self.basis, self.dm_model.fitted_opd_m)
             self.dm_truths = DmHistory(np.zeros(self.basis.num_modes))
+            self.exposure.dm = ModalDmHistory(self.dm_model)
         self.pending: dict[int, dict] = {}
         self.next_frame = 0
         self.dm_answered = -1
@@ -123,9 +124,10 @@ class WfsNode(LoopNode):
         try:
             modal_m = from_float64_field(state["modal_m"], (self.dm_model.num_modes,), name="DmState.modal_m")
             actuators_m = from_float64_field(state["actuators_m"], name="DmState.actuators_m")
-            opd_m = opd_of_shape(self.dm_model, modal_m, actuators_m)
-            truth_m = self.dm_truth.of_state(modal_m, actuators_m, opd_m)
-            self.exposure.dm.add(state["applied_time_s"], opd_m)
+            # A modal state needs no map (ModalDmHistory); clipped strokes do.
+            clipped_opd_m = None if len(actuators_m) == 0 else opd_of_shape(self.dm_model, modal_m, actuators_m)
+            truth_m = self.dm_truth.of_state(modal_m, actuators_m, clipped_opd_m)
+            self.exposure.dm.add(state["applied_time_s"], modal_m, clipped_opd_m)
             self.dm_truths.add(state["applied_time_s"], truth_m)
         except ValueError as exc:
             self.count_rejected(str(exc), kind="dm")
