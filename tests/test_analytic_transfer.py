@@ -203,8 +203,16 @@ def test_integrator_bank_and_validation():
     IntegratorBank([0.8], loop=LoopModel(RATE_HZ))
     with pytest.raises(ValueError, match="shape"):
         bank.update([1.0])
-    with pytest.raises(ValueError, match="non-finite"):
-        bank.update([1.0, np.inf])
+    for bad in ([1.0, np.inf], [np.nan, 0.0], [-np.inf, np.inf]):
+        history = (bank._measurements.copy(), bank._commands.copy())
+        with pytest.raises(ValueError, match="non-finite values at modes"):
+            bank.update(bad)
+        # A refused measurement leaves the histories as they were.
+        np.testing.assert_array_equal(bank._measurements, history[0])
+        np.testing.assert_array_equal(bank._commands, history[1])
+    # Finite values whose sum overflows are measurements still (the check sums first).
+    huge = IntegratorBank([1e-300, 1e-300])
+    np.testing.assert_allclose(huge.update([1.7e308, 1.7e308]), [1.7e8, 1.7e8])
     with pytest.raises(ValueError, match="delay_frames"):
         LoopModel(100.0, delay_frames=-1)
 

@@ -10,6 +10,8 @@ is ``a = [g]``, ``b = [1]``; a leaky integrator has ``b = [1 - leak]``.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.polynomial import polynomial as npoly
 from scipy.optimize import brentq
@@ -278,15 +280,18 @@ class ArmaBank:
         m = np.asarray(measurement, dtype=float)
         if m.shape != (self.num_modes,):
             raise ValueError(f"measurement must have shape ({self.num_modes},), got {m.shape}")
-        if not np.all(np.isfinite(m)):
+        # One sum settles the usual case: a NaN or an infinity anywhere makes it non-finite.
+        if not math.isfinite(float(np.add.reduce(m))) and not np.all(np.isfinite(m)):
             raise ValueError(f"measurement has non-finite values at modes "
                              f"{np.nonzero(~np.isfinite(m))[0].tolist()}")
-        self._measurements = np.roll(self._measurements, 1, axis=1)
+        # The histories shift in place: np.roll builds a new array each call, and its two
+        # calls were two thirds of an update. numpy copies overlapping slices correctly.
+        self._measurements[:, 1:] = self._measurements[:, :-1]
         self._measurements[:, 0] = m
         command = (np.einsum("km,km->k", self.a, self._measurements)
                    + np.einsum("kn,kn->k", self.b, self._commands))
         if self.b.shape[1]:
-            self._commands = np.roll(self._commands, 1, axis=1)
+            self._commands[:, 1:] = self._commands[:, :-1]
             self._commands[:, 0] = command
         return command
 
