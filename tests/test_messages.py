@@ -189,6 +189,21 @@ def test_normalized_arrays_are_copies_and_bad_values_are_refused_as_encode_refus
     normalized = codec.normalize(values)
     image[0, 0] = 99.0                      # the publisher reuses its buffer: the reader's copy stays
     assert normalized["image_e"][0] == 0.0 and not normalized["image_e"].flags.writeable
+    # An array read-only down to its memory's owner (a frame its publisher froze) is shared, not
+    # copied; a read-only view of memory someone can still write is copied.
+    owner = np.arange(32.0)
+    owner.flags.writeable = False
+    frozen = owner.reshape(2, 4, 4)
+    assert np.shares_memory(codec.normalize({"image_e": frozen[1]})["image_e"], owner)
+    from_bytes = np.frombuffer(owner.tobytes())   # bytes cannot change either
+    assert np.shares_memory(codec.normalize({"image_e": from_bytes})["image_e"], from_bytes)
+    view = image.view()
+    view.flags.writeable = False
+    shared = codec.normalize({"image_e": view})["image_e"]
+    image[0, 1] = 5.0
+    assert shared[1] == 1.0 and not np.shares_memory(shared, image)
+    column = frozen[:, 0, 0]                    # frozen but not contiguous: a contiguous copy
+    assert codec.normalize({"image_e": column})["image_e"].tolist() == [0.0, 16.0]
     for bad, problem in [({"frame_idx": 7}, "no field"), ({"frame_index": -1}, "frame_index"),
                          ({"frame_index": 2 ** 70}, "frame_index"), ({"basis_id": 3}, "basis_id"),
                          ({"basis_id": "\ud800"}, "basis_id"), ({"image_e": ["a", "b"]}, "image_e"),

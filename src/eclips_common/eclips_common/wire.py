@@ -18,7 +18,7 @@ bytes against ``rclpy.serialization.serialize_message`` for every loop type.
 A reader in the publisher's own process (:mod:`.intra`) is handed the field
 values themselves, as :meth:`WireCodec.normalize` makes them: what decoding the
 bytes would give (every field, each number as the CDR round trip leaves it,
-arrays as read-only copies), without encoding or decoding. The bytes are made
+arrays as read-only copies, or shared where no one can write them), without encoding or decoding. The bytes are made
 only for a reader in another process (DDS) or a record topic, from those same
 values. ``tests/test_messages.py`` holds ``normalize`` to ``decode(encode())``
 for every loop type, and ``tests/test_deployments.py`` the bags of the two ways.
@@ -78,6 +78,14 @@ def _unchanged_by_round_trip(kind: str) -> tuple[type | None, int | None, int | 
         signed = _PRIMITIVES[kind].islower()
         return int, -(1 << (bits - 1)) if signed else 0, (1 << (bits - 1 if signed else bits)) - 1
     return None, None, None     # float32 rounds, strings and sequences have their own path
+
+
+def _frozen(array: np.ndarray) -> bool:
+    """Whether no one can write ``array``'s values: it and the array or bytes owning its memory are read-only."""
+    owner = array.base
+    return not array.flags.writeable and (
+        owner is None or type(owner) is bytes
+        or (type(owner) is np.ndarray and not owner.flags.writeable and owner.base is None))
 
 
 class WireCodec:
@@ -164,7 +172,9 @@ class WireCodec:
         Numbers go through their CDR type (ranges checked, ``float`` fields
         rounded to float32), missing fields take their defaults, sequences
         become read-only contiguous arrays of their type that share no memory
-        with ``values``. ``encode`` of the result gives the bytes of ``values``.
+        with ``values``, except an array read-only down to its memory's owner
+        (no one can change it), which is taken as it is. ``encode`` of the
+        result gives the bytes of ``values``.
 
         Raises
         ------
@@ -190,7 +200,9 @@ class WireCodec:
                 message[name] = value
             else:
                 if type(value) is np.ndarray and value.dtype == spec:
-                    array = value.flatten()   # a C-order copy
+                    # A C-order copy, unless no one can change the values (a fresh map its
+                    # publisher froze): that one is shared, as CDR bytes would be.
+                    array = value.reshape(-1) if value.flags.c_contiguous and _frozen(value) else value.flatten()
                 else:
                     array = self._array(name, value, spec)
                     if isinstance(value, np.ndarray) and np.may_share_memory(array, value):

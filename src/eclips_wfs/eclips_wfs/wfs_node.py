@@ -187,6 +187,7 @@ class WfsNode(LoopNode):
         start_s = frame["exposure_start_s"]
         end_s = start_s + (frame["exposure_s"] or self.period_s)
         result = self.exposure.expose(k, opd_m, start_s, end_s)
+        result.image_e.flags.writeable = False   # a fresh image no one changes: readers in the process share it
         truths = ((), ())
         if disturbance_m is not None:
             truths = (disturbance_m, disturbance_m - self.dm_truths.mean_opd_m(start_s, end_s))
