@@ -41,7 +41,7 @@ from pathlib import Path
 STAGES = (
     ("WFS: detector noise (photon, read)", ("ZwfsDetector.add_noise",)),
     ("WFS: ZWFS intensity and binning", ("ZwfsDetector.normalized_image",)),
-    ("WFS: DM mean over the exposure", ("DmHistory.mean_opd_m",)),
+    ("WFS: DM mean over the exposure", ("ModalDmHistory.mean_opd_m", "DmHistory.mean_opd_m")),
     ("WFS: exposure, rest (noise seed, residual)", ("ExposureModel.expose",)),
     ("WFS: ground-truth projection", ("PcaBasis.project",)),
     ("telescope: exposure-averaged OPD", ("TelescopeSource.",)),
