@@ -352,10 +352,12 @@ def format_point(point: dict, title: str) -> str:
     if cpu and cpu["window_s"]:
         processes = ", ".join(f"{name} {100 * (cpu[name] or 0.0):.1f}" for name in cpu["processes"])
         recorder = f"; recorder {100 * cpu['recorder']:.1f}" if cpu.get("recorder") is not None else ""
+        others = loop_stats.others_share(cpu)
+        others_text = (f"others {100 * others:.0f}" if others is not None else
+                       "others unknown: /proc/stat counted less than the processes ran")
         lines.append(f"   CPU % of one core over {cpu['window_s']:.1f} s, per process: {processes}; loop total "
                      f"{100 * cpu['loop_total']:.1f}{recorder}; harness {100 * cpu['harness']:.1f}; machine busy "
-                     f"{100 * cpu['machine_busy']:.0f} of {100 * os.cpu_count()} "
-                     f"(others {100 * (cpu['machine_busy'] - cpu['loop_total'] - (cpu.get('recorder') or 0.0) - cpu['harness']):.0f}), "
+                     f"{100 * cpu['machine_busy']:.0f} of {100 * os.cpu_count()} ({others_text}), "
                      f"steal {100 * cpu['machine_steal']:.0f}")
     ok, reason = point["sustained"]
     lines.append(f"   sustained (no lost frame, rate held): {'yes' if ok else 'no: ' + reason}")

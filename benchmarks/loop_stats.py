@@ -280,6 +280,19 @@ def cpu_shares(sample_times_s, cpu_s: dict, start_s: float, end_s: float) -> dic
             "window_s": float(span_s)}
 
 
+def others_share(cpu: dict, tolerance: float = 0.05) -> float | None:
+    """CPU of the machine's other processes, in cores: its busy time less the run's processes'.
+
+    ``cpu`` is `cpu_shares` of ``machine_busy``, ``loop_total``, ``recorder`` (None when
+    not recording) and ``harness``. The machine's busy time is the kernel's tick count
+    (/proc/stat), the processes' their own run time: a machine count more than
+    ``tolerance`` cores below theirs (seen once: -0.83) says nothing of the others, and
+    gives None.
+    """
+    others = cpu["machine_busy"] - cpu["loop_total"] - (cpu.get("recorder") or 0.0) - cpu["harness"]
+    return others if others >= -tolerance else None
+
+
 def sustained(stats: dict, node_lost: int, completed: bool, rate_tolerance: float = 0.01,
               opened: str | None = None) -> tuple[bool, str]:
     """Whether a run held its rate: no lost frame, the telescope kept the nominal rate, the loop stayed closed.

@@ -189,6 +189,14 @@ def test_cpu_shares_over_the_samples_inside_the_window():
     assert loop_stats.cpu_shares(t, {"wfs": node_s}, T0_S + 3.1, T0_S + 3.3)["wfs"] is None
 
 
+def test_other_processes_share_is_the_machine_s_less_the_run_s_or_unknown_when_below_it():
+    cpu = {"machine_busy": 1.6, "loop_total": 0.9, "recorder": 0.3, "harness": 0.1}
+    assert loop_stats.others_share(cpu) == pytest.approx(0.3)
+    assert loop_stats.others_share({**cpu, "recorder": None}) == pytest.approx(0.6)
+    assert loop_stats.others_share({**cpu, "machine_busy": 1.28}) == pytest.approx(-0.02)  # tick rounding
+    assert loop_stats.others_share({**cpu, "machine_busy": 0.51}) is None
+
+
 @pytest.mark.parametrize("threshold_hz", [50.0, 300.0, 1000.0, 2999.0, 5000.0])
 def test_max_rate_search_finds_the_threshold_within_tolerance(threshold_hz):
     tolerance = 0.1
