@@ -241,6 +241,27 @@ def test_frames_synthesised_in_blocks_are_within_the_bound_and_do_not_depend_on_
             TelescopeSource.from_series(series, 1000.0, synthesis_block_frames=bad)
 
 
+def test_the_next_block_is_synthesised_ahead_and_equals_the_one_made_on_demand(basis):
+    mean_m = basis.mean_opd_m + 2e-9 * ~basis.mask   # a static map also off the mask
+    # 50 frames at 100 Hz replayed once: blocks of 8 frames, the last of 2.
+    ahead = TelescopeSource(basis.coefficients_m, basis.modes_m, basis.mask, mean_m, 100.0, 100.0,
+                            mode="once", synthesis_block_frames=8)
+    cold = TelescopeSource(basis.coefficients_m, basis.modes_m, basis.mask, mean_m, 100.0, 100.0,
+                           mode="once", synthesis_block_frames=8)
+    first = ahead.frame_opd_m(3)
+    assert list(ahead._ahead) == [(0.0, 8)]                         # the next block is on its way
+    for k in range(ahead.num_frames):
+        expected = cold.frame_opd_m(k)
+        cold._ahead.clear()                                         # ``cold`` makes every block itself
+        np.testing.assert_array_equal(ahead.frame_opd_m(k), expected)
+    assert not ahead._ahead                                         # nothing past the end of "once"
+    with pytest.raises(ValueError, match="read-only"):
+        first[0, 0] = 1.0                                           # readers in the process share it
+    # Read out of order, a block not made ahead is made on demand, and the next one started.
+    assert np.array_equal(ahead.frame_opd_m(17), cold.frame_opd_m(17))
+    assert list(ahead._ahead) == [(0.0, 24)]
+
+
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 @pytest.mark.parametrize("exposure_s", [0.0, 0.01])
 def test_the_telescope_s_projection_on_a_basis_is_the_projection_of_its_map(basis, exposure_s, dtype):

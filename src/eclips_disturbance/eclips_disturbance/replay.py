@@ -45,12 +45,16 @@ consecutive frames synthesised in one matrix-matrix product (frames
 ``B j .. B j + B - 1``, whichever of them is asked for first), so the matrix
 is read once per B frames. A frame's value then depends only on its block,
 not on the order frames are asked for; it may differ from the one-frame
-product in the last bits (both are within the bound above).
+product in the last bits (both are within the bound above). While a block's
+frames are read, a worker thread synthesises the next block (numpy releases
+the GIL in the product and the copies), so a series read in order finds it
+made, off the thread that publishes the frames.
 ``benchmarks/bench_synthesis_precision.py`` times both.
 """
 from __future__ import annotations
 
 import math
+from concurrent.futures import Future, ThreadPoolExecutor
 from fractions import Fraction
 from pathlib import Path
 
@@ -198,9 +202,12 @@ class TelescopeSource:
             self.dynamic_rms_m = math.sqrt(float(np.mean(np.sum((self._stream @ gram) * self._stream, axis=1))))
         self._exposure_streams: dict[float, np.ndarray] = {}
         self.synthesis_block_frames = int(synthesis_block_frames)
-        # (exposure_s, first frame) of the block held, and its (B, P) pixels before the static map.
+        # (exposure_s, first frame) of the block held, and its (B, n, n) maps; the next block's
+        # future, synthesised by the worker thread while this one is read.
         self._block_key: tuple[float, int] | None = None
-        self._block_pixels_m = np.empty((0, 0))
+        self._block_maps_m = np.empty((0,) + mask.shape)
+        self._ahead: dict[tuple[float, int], Future] = {}
+        self._worker: ThreadPoolExecutor | None = None
 
     @classmethod
     def from_series(cls, series: ModalSeries, rate_hz: float, *, basis: PcaBasis | None = None,
@@ -274,21 +281,52 @@ class TelescopeSource:
     def frame_opd_m(self, k: int, exposure_s: float = 0.0) -> np.ndarray:
         """OPD (n, n) [m] of loop frame ``k``: instantaneous (``exposure_s`` 0) or exposure-averaged.
 
-        Synthesised ``synthesis_block_frames`` frames at a time (module notes).
+        Synthesised ``synthesis_block_frames`` frames at a time (module notes); a
+        block's frames are read-only views of its maps.
         """
         if self._synthesis is None or self.synthesis_block_frames == 1:
             return self.synthesise(self.coefficients(k, exposure_s))
         self._index(k)  # refuses a frame past a "once" series' end, as coefficients() does
         first = k - k % self.synthesis_block_frames
         if self._block_key != (exposure_s, first):
-            stop = first + self.synthesis_block_frames
-            if self.num_frames is not None:
-                stop = min(stop, self.num_frames)
-            block = self._loop_stream(exposure_s)[[self._index(j) for j in range(first, stop)]]
-            block = block.astype(self._synthesis.dtype)
-            self._block_pixels_m = block @ self._synthesis.T
-            self._block_key = (exposure_s, first)
-        return self._map_of(self._block_pixels_m[k - first])
+            key = (exposure_s, first)
+            ahead = self._ahead.pop(key, None)
+            self._ahead.clear()
+            self._block_maps_m = (ahead.result() if ahead is not None
+                                  else self._synthesise_block(self._block_coefficients(key)))
+            self._block_key = key
+            self._synthesise_ahead((exposure_s, first + self.synthesis_block_frames))
+        return self._block_maps_m[k - first]
+
+    def _block_coefficients(self, key: tuple[float, int]) -> np.ndarray:
+        """Synthesis coefficients (B, K) of the block ``key`` = (exposure_s, first frame)."""
+        exposure_s, first = key
+        stop = first + self.synthesis_block_frames
+        if self.num_frames is not None:
+            stop = min(stop, self.num_frames)
+        block = self._loop_stream(exposure_s)[[self._index(j) for j in range(first, stop)]]
+        return block.astype(self._synthesis.dtype)
+
+    def _synthesise_block(self, coefficients: np.ndarray) -> np.ndarray:
+        """Read-only maps (B, n, n) of a block's coefficients (B, K), each as `_map_of` makes it.
+
+        Reads only what never changes after construction: safe on the worker thread.
+        """
+        maps_m = np.empty((len(coefficients),) + self.mask.shape)
+        maps_m[:] = self.mean_opd_m
+        maps_m.reshape(len(coefficients), -1)[:, self._pixels] = (self._mean_pixels_m
+                                                                  + coefficients @ self._synthesis.T)
+        maps_m.flags.writeable = False
+        return maps_m
+
+    def _synthesise_ahead(self, key: tuple[float, int]) -> None:
+        """Start the block ``key`` on the worker thread, where a series read in order asks for it next."""
+        if self.num_frames is not None and key[1] >= self.num_frames:
+            return
+        if self._worker is None:
+            self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="telescope-synthesis")
+        # The coefficients here: the exposure stream is computed and cached on first use.
+        self._ahead[key] = self._worker.submit(self._synthesise_block, self._block_coefficients(key))
 
     def coefficients(self, k: int, exposure_s: float = 0.0) -> np.ndarray:
         """Synthesis coefficients (K,) of frame ``k``: instantaneous, or averaged over ``exposure_s`` > 0."""
