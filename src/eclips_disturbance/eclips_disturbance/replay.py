@@ -308,14 +308,11 @@ class TelescopeSource:
         return block.astype(self._synthesis.dtype)
 
     def _synthesise_block(self, coefficients: np.ndarray) -> np.ndarray:
-        """Read-only maps (B, n, n) of a block's coefficients (B, K), each as `_map_of` makes it.
+        """Read-only maps (B, n, n) of a block's coefficients (B, K).
 
         Reads only what never changes after construction: safe on the worker thread.
         """
-        maps_m = np.empty((len(coefficients),) + self.mask.shape)
-        maps_m[:] = self.mean_opd_m
-        maps_m.reshape(len(coefficients), -1)[:, self._pixels] = (self._mean_pixels_m
-                                                                  + coefficients @ self._synthesis.T)
+        maps_m = self._map_of(coefficients @ self._synthesis.T)
         maps_m.flags.writeable = False
         return maps_m
 
@@ -325,7 +322,8 @@ class TelescopeSource:
             return
         if self._worker is None:
             self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="telescope-synthesis")
-        # The coefficients here: the exposure stream is computed and cached on first use.
+        # The coefficients are gathered on this thread: the exposure stream is computed and
+        # cached on first use, which the worker must not race.
         self._ahead[key] = self._worker.submit(self._synthesise_block, self._block_coefficients(key))
 
     def coefficients(self, k: int, exposure_s: float = 0.0) -> np.ndarray:
@@ -342,9 +340,10 @@ class TelescopeSource:
                             else self._synthesis @ np.asarray(coefficients, dtype=self._synthesis.dtype))
 
     def _map_of(self, pixels_m: np.ndarray) -> np.ndarray:
-        """The static map with the synthesised ``pixels_m`` (P,) added on the mask."""
-        opd_m = np.array(self.mean_opd_m, dtype=float)
-        opd_m.reshape(-1)[self._pixels] = self._mean_pixels_m + pixels_m
+        """Maps (..., n, n): the static map with the synthesised ``pixels_m`` (..., P) added on the mask."""
+        opd_m = np.empty(pixels_m.shape[:-1] + self.mask.shape)
+        opd_m[...] = self.mean_opd_m
+        opd_m.reshape(pixels_m.shape[:-1] + (-1,))[..., self._pixels] = self._mean_pixels_m + pixels_m
         return opd_m
 
     def projection_onto(self, basis: PcaBasis) -> tuple[np.ndarray, np.ndarray] | None:

@@ -169,7 +169,7 @@ class TelescopeNode(LoopNode):
         started = time.perf_counter()
         k = self.frame_index
         opd_m = self.source.frame_opd_m(k + 1, self.exposure_s)
-        opd_m.flags.writeable = False   # a fresh map no one changes: readers in the process share it
+        opd_m.flags.writeable = False   # a map no one changes: readers in the process share it, uncopied
         projection_m = (None if self.projection is None
                         else self.coefficients_of(k) @ self.projection[0] + self.projection[1])
         record = self.record_pub if self.record_pub is not None and k % self.decimation == 0 else None
