@@ -152,6 +152,60 @@ def test_an_rtc_skipping_every_frame_says_so_and_runs_again_at_its_next_command(
         rtc.destroy_node()
 
 
+def test_an_rtc_flapping_between_states_records_every_transition_and_logs_and_publishes_few(
+        small_run, ros_context, monkeypatch):
+    """Overloaded, the RTC skips and commands again every few frames: each transition is an event, but
+    its log line is throttled and counted, and its status waits out the interval, then comes with a frame."""
+    from eclips_common import node as loop_node
+    from eclips_rtc.rtc_node import RtcNode
+    rtc = RtcNode(context=ros_context, parameter_overrides=node_parameters(
+        str(small_run), "rtc", {"timing": "realtime", "max_frame_age_frames": 3.0, "wfs_timeout_frames": 2}))
+    statuses, events, logged = [], [], []
+    rtc.cmd_pub.publish = lambda values, also=None: None
+    rtc.events_pub.publish = events.append
+    rtc._status_pub.publish = statuses.append
+
+    class Logger:
+        def info(self, message):
+            logged.append(("info", message))
+
+        def warning(self, message):
+            logged.append(("warning", message))
+
+        error = warning
+
+    rtc.get_logger = Logger
+    codec = WireCodec(WfsFrame)
+    index = iter(range(1, 10_000))
+
+    def frame(age_frames: float) -> dict:
+        end_s = time.time() - age_frames * rtc.period_s
+        return codec.decode(codec.encode({"frame_index": next(index), "exposure_start_s": end_s - rtc.period_s,
+                                          "exposure_s": rtc.period_s, "image_e": rtc.rtc.calibration.reference_image}))
+    try:
+        rtc.state = "running"
+        monkeypatch.setattr(loop_node, "STATE_STATUS_INTERVAL_S", 3600.0)
+        for _ in range(10):
+            rtc.on_image(frame(5.0))
+            rtc.on_image(frame(5.0))
+            rtc.on_image(frame(0.2))
+        states = [e.message.split(": ")[1] for e in events if e.kind == EventKind.NODE_STATE]
+        assert states == ["skipping", "running"] * 10
+        # One status for the first transition; the other 19 wait, and so do the log lines after the
+        # first of each state (the stale frames' warnings are throttled too).
+        assert len(statuses) == 1 and statuses[0].state == "skipping"
+        assert [severity for severity, message in logged] == ["warning", "warning", "info"], logged
+        assert "commanding again" in logged[2][1]
+        assert rtc.status().warnings_repeated >= 18
+        monkeypatch.setattr(loop_node, "STATE_STATUS_INTERVAL_S", 0.0)
+        rtc.on_image(frame(0.2))
+        assert len(statuses) == 2 and statuses[-1].state == "running"
+        rtc.on_image(frame(0.2))
+        assert len(statuses) == 2, "no status is due: nothing changed since the last"
+    finally:
+        rtc.destroy_node()
+
+
 # -- item 13: the refusal comes last ------------------------------------------------------------------
 
 # A node that refuses (wfs) or one still importing (no signal handlers: SIGINT would print a traceback).

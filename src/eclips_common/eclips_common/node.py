@@ -25,6 +25,9 @@ from .scheduler import WallClockScheduler
 from .timing_log import FrameTimeLog
 from .wire import WirePublisher, stamp_fields
 
+#: Shortest time [s] between two statuses published for state changes (see LoopNode.set_state).
+STATE_STATUS_INTERVAL_S = 0.1
+
 TIME_LOG_DIR = Param("time_log_dir", "", "write per-frame event times to <dir>/<node>.npz when the node "
                      "stops ('' = off; for the latency benchmark)")
 
@@ -56,6 +59,8 @@ class LoopNode(Node):
         self.inputs_lost = {}
         self.warnings_repeated = 0
         self._warned_s = {}
+        self._state_status_s = -math.inf
+        self._status_behind = False
         common = declare_parameters(self, [TIME_LOG_DIR, REALTIME_PRIORITY, TIMING])
         self.timing = common["timing"]
         log_dir = common["time_log_dir"]
@@ -114,21 +119,33 @@ class LoopNode(Node):
             self.publish_status()
 
     def set_state(self, state: str, message: str, severity: str) -> None:
-        """Enter ``state``: log it (``severity`` info, warning or error), publish the status at once and a
-        NODE_STATE event (the bag holds every transition)."""
+        """Enter ``state``: log it (``severity`` info, warning or error), publish the status and a
+        NODE_STATE event (the bag holds every transition).
+
+        An overloaded loop flaps between states every few frames (safe hold, running,
+        skipping): at 1 kHz the RTC and the DM changed state some 400 times a second, and
+        the log line and the status of each took 8 % of the loop's CPU, which deepened
+        the overload (``benchmarks/profile_frame.py``). So the log of an info or a
+        warning goes through the per-second throttle of :meth:`warn` (counted in
+        ``warnings_repeated``), and the status goes out at once unless one went out for a
+        transition less than ``STATE_STATUS_INTERVAL_S`` ago; the next frame after that
+        interval, or the periodic status, then carries the state. Errors are always
+        logged, and the event of every transition is always published: the record
+        misses none (a DM's trip was lost from it when a start-up flap had logged one).
+        """
         self.state = state
         self.last_message = message
-        # rclpy refuses two severities from one call site: one call each. An overloaded
-        # loop flaps between states every few frames (safe hold, running, skipping):
-        # warnings then go through the per-second throttle of the log, not their events
-        # (a DM's trip was lost from the record when a start-up flap had logged one).
+        # rclpy refuses two severities from one call site: one call each.
         if severity == "error":
             self.get_logger().error(message)
-        elif severity == "warning":
-            self.warn(f"state {state}", message)
         else:
-            self.get_logger().info(message)
-        self.publish_status()
+            self._log_throttled(f"state {state}", message, severity)
+        now_s = time.monotonic()
+        if now_s - self._state_status_s >= STATE_STATUS_INTERVAL_S:
+            self._state_status_s = now_s
+            self.publish_status()
+        else:
+            self._status_behind = True
         self.publish_event(LoopEvent.NODE_STATE, f"{self.get_name()}: {state}: {message}")
 
     def publish_event(self, kind: int, message: str) -> None:
@@ -214,6 +231,9 @@ class LoopNode(Node):
         self.last_frame_index = frame_index
         self._busy_total_s += busy_s
         self._busy_max_s = max(self._busy_max_s, busy_s)
+        if self._status_behind and time.monotonic() - self._state_status_s >= STATE_STATUS_INTERVAL_S:
+            self._state_status_s = time.monotonic()
+            self.publish_status()
 
     def count_rejected(self, reason: str, kind: str = "rejected") -> None:
         self.frames_rejected += 1
@@ -228,13 +248,20 @@ class LoopNode(Node):
         took a third of the RTC's CPU in logging alone: a repeated warning costs a
         counter (``warnings_repeated`` in the status) and the status's ``message``.
         """
+        return self._log_throttled(kind, message, "warning")
+
+    def _log_throttled(self, kind: str, message: str, severity: str) -> bool:
+        """:meth:`warn` at ``severity`` (info or warning)."""
         self.last_message = message
         now_s = time.monotonic()
         if now_s - self._warned_s.get(kind, -math.inf) < 1.0:
             self.warnings_repeated += 1
             return False
         self._warned_s[kind] = now_s
-        self.get_logger().warning(message)
+        if severity == "warning":
+            self.get_logger().warning(message)
+        else:
+            self.get_logger().info(message)
         return True
 
     def stamp_like(self, source: dict) -> dict:
@@ -279,6 +306,7 @@ class LoopNode(Node):
         return msg
 
     def publish_status(self) -> None:
+        self._status_behind = False
         self._status_pub.publish(self.status())
 
 
