@@ -35,6 +35,7 @@ import os
 import platform
 import shutil
 import signal
+import statistics
 import sys
 import time
 from contextlib import ExitStack
@@ -342,6 +343,23 @@ def format_point(point: dict, title: str) -> str:
     lines.append(f"   frames: {frames['lost']} lost, {frames['unanswered_at_stop']} unanswered at stop, "
                  f"{frames['late']} late ({100 * frames['late_fraction']:.2f} %, applied > 0.5 frame after due); "
                  f"never reached wfs/rtc/dm: {missing['wfs']}/{missing['rtc']}/{missing['dm']}")
+    episodes = stats["loss_episodes"]
+    if episodes["episodes"]:
+        worst = [value for value in episodes["publish_lateness_max_ms"] if value is not None]
+        line = f"   lost frames in {episodes['episodes']} episodes (most in one: {max(episodes['lost'])})"
+        if worst:
+            line += (f"; in each the telescope published a frame up to {min(worst):.1f}-{max(worst):.1f} ms "
+                     f"(median {statistics.median(worst):.1f}) after its exposure end")
+        lines.append(line)
+    startup = stats["startup"]
+    if startup["max_ms"] is not None:
+        lines.append(f"   start-up: frames 0-{len(startup['ages_ms']) - 1} reached the RTC at most "
+                     f"{startup['max_ms']:.2f} ms ({startup['max_ms'] * c['rate_hz'] / 1e3:.2f} frames) after their "
+                     f"exposure end")
+    gc_stats = stats["gc"]
+    if gc_stats["collections"]:
+        lines.append(f"   garbage collections: {gc_stats['collections']}, longest {gc_stats['longest_ms']:.2f} ms, "
+                     f"{gc_stats['over_1ms']} over 1 ms")
     lines.append("   node counters (processed/late/lost/rejected): " + ", ".join(
         f"{name} {n['processed']}/{n['late']}/{n['lost']}/{n['rejected']}" for name, n in point["nodes"].items()))
     lines.append("   messages that never arrived, per hop (node <- topic): " + (", ".join(

@@ -181,6 +181,65 @@ def frame_accounting(logs: dict, rate_hz: float, delay_frames: float) -> dict:
             "not_ready_in_time": int(np.count_nonzero(ready_s >= delay_frames * period_s))}
 
 
+def loss_episodes(logs: dict, gap_frames: int = 20, lookback_frames: int = 20) -> dict:
+    """The lost frames (never applied, as :func:`frame_accounting` counts them) grouped into episodes.
+
+    Lost frames less than ``gap_frames`` apart are one episode. For each, the
+    latest the telescope published a frame after its exposure end (its tick's
+    lateness plus its own work), over the episode and the ``lookback_frames``
+    before it: in a composed deployment one thread runs the whole chain, so a
+    late tick says that thread was held up (busy with earlier frames, waiting
+    for a core or the GIL) when the loss began.
+    """
+    published = event(logs, "telescope", "exposure_end")
+    applied = event(logs, "dm", "applied")
+    last_applied = int(applied[0].max()) if applied[0].size else -1
+    answerable = published[0][published[0] <= last_applied]
+    lost = answerable[~np.isin(answerable, applied[0])]
+    if not lost.size:
+        return {"episodes": 0, "first_frames": [], "lost": [], "publish_lateness_max_ms": []}
+    breaks = np.flatnonzero(np.diff(lost) > gap_frames)
+    starts, ends = np.r_[lost[0], lost[breaks + 1]], np.r_[lost[breaks], lost[-1]]
+    frames, lateness_s = delays_s(published, event(logs, "telescope", "published"))
+    worst_ms = []
+    for start, end in zip(starts, ends):
+        near = (frames >= start - lookback_frames) & (frames <= end)
+        worst_ms.append(float(lateness_s[near].max()) * 1e3 if near.any() else None)
+    return {"episodes": int(starts.size), "first_frames": starts.tolist(),
+            "lost": [int(np.count_nonzero((lost >= a) & (lost <= b))) for a, b in zip(starts, ends)],
+            "publish_lateness_max_ms": worst_ms}
+
+
+def startup_ages(logs: dict, frames: int = 10) -> dict:
+    """Age at the RTC (exposure end -> RTC received) of the first ``frames`` frames [ms], None for one it never got.
+
+    Outside the steady window: what a cold start costs, which the hop statistics leave out.
+    """
+    ends = dict(zip(*event(logs, "telescope", "exposure_end")))
+    received = dict(zip(*event(logs, "rtc", "received")))
+    ages_ms = [(float(received[k] - ends[k]) * 1e3 if k in received and k in ends else None) for k in range(frames)]
+    known = [age for age in ages_ms if age is not None]
+    return {"ages_ms": ages_ms, "max_ms": max(known) if known else None}
+
+
+def gc_pauses(logs: dict) -> dict:
+    """Garbage collections the nodes' processes marked (``gc_start`` / ``gc_end``, frame = generation).
+
+    ``eclips_common.node.run_nodes`` marks them in the time log of a process's first node.
+    """
+    durations_s = []
+    for node_logs in logs.values():
+        starts, ends = node_logs.get("gc_start"), node_logs.get("gc_end")
+        if starts is None or ends is None:
+            continue
+        count = min(len(starts[1]), len(ends[1]))
+        durations_s.extend(np.asarray(ends[1][:count]) - np.asarray(starts[1][:count]))
+    durations_s = np.asarray(durations_s, dtype=np.float64)
+    return {"collections": int(durations_s.size),
+            "longest_ms": float(durations_s.max()) * 1e3 if durations_s.size else None,
+            "over_1ms": int(np.count_nonzero(durations_s > 1e-3))}
+
+
 def loop_statistics(logs: dict, rate_hz: float, delay_frames: float, warmup_s: float) -> dict:
     """Every figure of one loop run: hop latencies, frame period, frame accounting.
 
@@ -209,6 +268,9 @@ def loop_statistics(logs: dict, rate_hz: float, delay_frames: float, warmup_s: f
         "p99_under_one_frame": ready_frames["p99"] is not None and ready_frames["p99"] < 1.0,
         "jitter": frame_period_jitter(logs, rate_hz, warmup_s),
         "frames": frame_accounting(logs, rate_hz, delay_frames),
+        "loss_episodes": loss_episodes(logs),
+        "gc": gc_pauses(logs),
+        "startup": startup_ages(logs),
     }
 
 

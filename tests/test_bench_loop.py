@@ -109,6 +109,49 @@ def test_a_missing_frame_is_lost_where_it_went_missing_and_the_tail_is_not():
     assert stats["hops"]["opd_transport"]["count"] == 2000 - 2 - 3
 
 
+def test_lost_frames_are_grouped_into_episodes_with_the_telescope_s_worst_lateness_before_each():
+    logs = synthetic_logs(lost=[100, 101, 110, 500, 900, 915, 916])
+    frames, published_s = logs["telescope"]["published"]
+    published_s = published_s.copy()
+    published_s[95] += 6e-3      # the tick before the first episode ran 6 ms late
+    published_s[480] += 3e-3     # within 20 frames before the second
+    published_s[700] += 9e-3     # far from any episode: not counted
+    logs["telescope"]["published"] = (frames, published_s)
+    episodes = loop_stats.loss_episodes(logs)
+    assert episodes["episodes"] == 3
+    assert episodes["first_frames"] == [100, 500, 900] and episodes["lost"] == [3, 1, 3]
+    assert episodes["publish_lateness_max_ms"] == pytest.approx(
+        [6.0 + DELAYS_S["telescope_publish"] * 1e3, 3.0 + DELAYS_S["telescope_publish"] * 1e3,
+         DELAYS_S["telescope_publish"] * 1e3], abs=1e-3)
+    assert loop_stats.loss_episodes(synthetic_logs())["episodes"] == 0
+
+
+def test_start_up_ages_at_the_rtc_of_the_first_frames():
+    logs = synthetic_logs(lost=[2])
+    frames, received_s = logs["rtc"]["received"]
+    received_s = received_s.copy()
+    received_s[frames == 1] += 5e-3
+    logs["rtc"]["received"] = (frames, received_s)
+    startup = loop_stats.startup_ages(logs, frames=4)
+    hop_ms = 1e3 * (DELAYS_S["telescope_publish"] + DELAYS_S["opd_transport"] + DELAYS_S["wfs_compute"]
+                    + DELAYS_S["image_transport"])
+    assert startup["ages_ms"][2] is None
+    assert startup["ages_ms"][0] == pytest.approx(hop_ms, abs=1e-3)
+    assert startup["max_ms"] == pytest.approx(hop_ms + 5.0, abs=1e-3)
+
+
+def test_garbage_collection_pauses_from_every_log_that_marked_them():
+    logs = synthetic_logs()
+    assert loop_stats.gc_pauses(logs) == {"collections": 0, "longest_ms": None, "over_1ms": 0}
+    logs["telescope"]["gc_start"] = (np.array([0, 2]), T0_S + np.array([0.1, 0.5]))
+    logs["telescope"]["gc_end"] = (np.array([0, 2]), T0_S + np.array([0.1002, 0.5031]))
+    logs["rtc"]["gc_start"] = (np.array([1]), T0_S + np.array([0.2]))
+    logs["rtc"]["gc_end"] = (np.array([1]), T0_S + np.array([0.2008]))
+    pauses = loop_stats.gc_pauses(logs)
+    assert pauses["collections"] == 3 and pauses["over_1ms"] == 1
+    assert pauses["longest_ms"] == pytest.approx(3.1, abs=1e-3)
+
+
 def test_a_frame_applied_more_than_half_a_frame_after_due_is_late():
     frames = loop_stats.frame_accounting(synthetic_logs(late=(10, 1200)), RATE_HZ, DELAY_FRAMES)
     assert frames["late"] == 2

@@ -23,7 +23,7 @@ from eclips_bringup.prepare import RunSpec, prepare_run
 from eclips_common.isolation import allocate_domain_id, node_pids
 from eclips_common.qos import TOPIC_COMMAND
 from eclips_common.wire import WireCodec
-from eclips_msgs.msg import WfsFrame
+from eclips_msgs.msg import OpdFrame, WfsFrame
 from eclips_wfs.calibration import Calibration
 
 SMALL = dict(rate_hz=100.0, grid_size_px=64, pixels_across=32, series_duration_s=4.0)
@@ -204,6 +204,58 @@ def test_an_rtc_flapping_between_states_records_every_transition_and_logs_and_pu
         assert len(statuses) == 2, "no status is due: nothing changed since the last"
     finally:
         rtc.destroy_node()
+
+
+def _same_state(a, b) -> bool:
+    """Equal attributes, arrays compared by value (the state a frame advances)."""
+    return vars(a).keys() == vars(b).keys() and all(
+        np.array_equal(x, y) if isinstance(x, np.ndarray) else x == y for x, y in zip(vars(a).values(), vars(b).values()))
+
+
+def test_a_rehearsal_changes_nothing_the_wfs_and_the_rtc_then_compute(small_run, ros_context):
+    """LoopNode.rehearse runs a frame's code before the start: it leaves the controllers' and the divergence
+    detector's state as it found it, and a rehearsed pair's images and commands are bit-identical to those of
+    a pair that did not rehearse."""
+    import copy
+
+    from eclips_rtc.rtc_node import RtcNode
+    from eclips_wfs.wfs_node import WfsNode
+    overrides = {"timing": "realtime", "max_frame_age_frames": 0.0}
+    outputs = {}
+    nodes = []
+    opd_codec, image_codec = WireCodec(OpdFrame), WireCodec(WfsFrame)
+    try:
+        for rehearsed in (True, False):
+            wfs = WfsNode(context=ros_context, parameter_overrides=node_parameters(str(small_run), "wfs", overrides))
+            rtc = RtcNode(context=ros_context, parameter_overrides=node_parameters(str(small_run), "rtc", overrides))
+            nodes += [wfs, rtc]
+            images, commands = [], []
+            wfs.image_pub.publish = lambda values, also=None, images=images: images.append(values)
+            rtc.cmd_pub.publish = lambda values, also=None, commands=commands: commands.append(values)
+            rtc.state = "running"
+            n = wfs.dm_shape[0]
+            rng = np.random.default_rng(5)
+            for k in range(5):
+                if k == 2 and rehearsed:
+                    # Mid-run, so that the state it must not touch is not the initial zeros.
+                    before = copy.deepcopy((rtc.rtc.controllers, rtc.divergence))
+                    wfs.rehearse()
+                    rtc.rehearse()
+                    assert _same_state(before[0], rtc.rtc.controllers) and _same_state(before[1], rtc.divergence)
+                opd_m = 20e-9 * rng.standard_normal((n, n))
+                wfs.on_opd(opd_codec.decode(opd_codec.encode({
+                    "frame_index": k, "grid_size_px": n, "pixel_scale_m": 15.0 / n, "opd_m": opd_m,
+                    "exposure_start_s": k * wfs.period_s, "exposure_s": wfs.period_s})))
+                rtc.on_image(image_codec.decode(image_codec.encode(images[-1])))
+            outputs[rehearsed] = [(np.asarray(i["image_e"]), np.asarray(c["values_m"])) for i, c in
+                                  zip(images, commands)]
+        assert len(outputs[True]) == len(outputs[False]) == 5
+        for (image_r, command_r), (image, command) in zip(outputs[True], outputs[False]):
+            assert np.array_equal(image_r, image) and np.array_equal(command_r, command)
+        assert np.any(outputs[True][1][1] != 0), "the state before the rehearsal is not all zeros"
+    finally:
+        for node in nodes:
+            node.destroy_node()
 
 
 # -- item 13: the refusal comes last ------------------------------------------------------------------

@@ -25,6 +25,8 @@ from .scheduler import WallClockScheduler
 from .timing_log import FrameTimeLog
 from .wire import WirePublisher, stamp_fields
 
+#: Times LoopNode.rehearse runs a frame's code: CPython specialises a function's bytecode after a few calls.
+REHEARSALS = 10
 #: Shortest time [s] between two statuses published for state changes (see LoopNode.set_state).
 STATE_STATUS_INTERVAL_S = 0.1
 
@@ -115,8 +117,20 @@ class LoopNode(Node):
         if self.outputs_connected():
             self._connect_timer.cancel()
             if self.state == "waiting":
+                self.rehearse()
                 self.state = "running"
             self.publish_status()
+
+    def rehearse(self) -> None:
+        """Run the code of a frame before the loop starts, changing no state (here: nothing to run).
+
+        The first frames of a real-time run paid for all that ran for the first time
+        (CPython's specialising interpreter, numpy's first calls, lazy caches): at 500 Hz,
+        composed, frames 1-2 and 4-5 reached the RTC 6 ms old, past its controllers' stable
+        delay, and were skipped (``benchmarks/bench_loop.py``). Nodes with work to do a
+        frame override this. It runs once, as the node's outputs are matched and before
+        the node reports "running": before the telescope, which waits for that, starts.
+        """
 
     def set_state(self, state: str, message: str, severity: str) -> None:
         """Enter ``state``: log it (``severity`` info, warning or error), publish the status and a
@@ -321,6 +335,14 @@ def process_scheduler(bus: intra.IntraProcessBus) -> WallClockScheduler:
     return _PROCESS_SCHEDULER
 
 
+def _gc_marks(times: FrameTimeLog):
+    """A ``gc.callbacks`` entry marking each collection's start and end (frame index = generation) in ``times``:
+    the latency benchmark tells a collector's pause from the machine's stalls with them."""
+    def mark(phase: str, info: dict) -> None:
+        times.mark("gc_start" if phase == "start" else "gc_end", info["generation"], time.time())
+    return mark
+
+
 def make_executor(context=None):
     """The executor the nodes spin in.
 
@@ -405,6 +427,9 @@ def run_nodes(node_classes, args=None) -> int:
     # them, which took 83 ms in the WFS (83 frames at 1 kHz, with the GIL held).
     gc.collect()
     gc.freeze()
+    logged = next((node for node in nodes if node.times.enabled), None)
+    if logged is not None:
+        gc.callbacks.append(_gc_marks(logged.times))
     try:
         while not stop.done() and rclpy.ok():
             executor.spin_until_future_complete(stop, timeout_sec=0.1)

@@ -164,6 +164,11 @@ class TelescopeNode(LoopNode):
             limit = min(limit or available, available)
         return bool(limit) and self.frame_index >= limit
 
+    def rehearse(self) -> None:
+        """The first frame's map, ahead: its block is made (and the next one started) before the first tick."""
+        if not self._finished():
+            self.source.frame_opd_m(self.frame_index + 1, self.exposure_s)
+
     def publish_frame(self, exposure_end_s: float) -> None:
         """Publish the frame whose exposure ends at ``exposure_end_s`` (simulated or wall clock)."""
         started = time.perf_counter()

@@ -39,6 +39,7 @@ logged, the controllers in use stay. Each outcome is a CONTROLLER_UPDATE event.
 """
 from __future__ import annotations
 
+import copy
 import threading
 import time
 
@@ -46,7 +47,7 @@ import numpy as np
 
 from eclips_common import intra
 from eclips_common.msgconv import from_float64_field
-from eclips_common.node import LoopNode, run_node
+from eclips_common.node import REHEARSALS, LoopNode, run_node
 from eclips_common.params import (DELAY_FRAMES, NUM_MODES, PIXELS_ACROSS, RATE_HZ, READ_NOISE_E, RECORDED, TIMING,
                                   Param, ParameterError, declare_parameters, load_file)
 from eclips_common.qos import (LOOP_QOS, STATUS_QOS, TOPIC_COMMAND, TOPIC_STATUS, TOPIC_WFS_IMAGE,
@@ -264,6 +265,18 @@ class RtcNode(LoopNode):
             source = "controller_file" if p["controller_file"] else "integrator_gain"
             raise ParameterError(name, source, f"refused: {exc}") from exc
         return ModalRtc(calibration, bank, loop)
+
+    def rehearse(self) -> None:
+        """The reference image's estimate, noise and control, :data:`REHEARSALS` times, on copies of the
+        controllers and the divergence detector (whose state a frame advances)."""
+        image_e = self.rtc.calibration.reference_image
+        controlled = self.rtc.controlled
+        controllers, divergence = copy.deepcopy(self.rtc.controllers), copy.deepcopy(self.divergence)
+        for _ in range(REHEARSALS):
+            measured_m = self.rtc.estimate(image_e)[:self.rtc.num_modes]
+            noise_m2 = self.rtc.measured_noise_var_m2(image_e, self.p["read_noise_e"])
+            divergence.update(measured_m[controlled], noise_m2[controlled])
+            controllers.update(measured_m)
 
     def on_image(self, frame: dict) -> None:
         started = time.perf_counter()

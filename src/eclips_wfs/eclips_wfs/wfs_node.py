@@ -25,7 +25,7 @@ import numpy as np
 
 from eclips_common import table1
 from eclips_common.msgconv import from_float64_field
-from eclips_common.node import LoopNode, run_node
+from eclips_common.node import REHEARSALS, LoopNode, run_node
 from eclips_common.params import (BASIS_FILE, DELAY_FRAMES, GRID_SIZE_PX, NUM_ACTUATORS_ACROSS, NUM_MODES,
                                   PIXELS_ACROSS, RATE_HZ, READ_NOISE_E, RECORD_DECIMATION, RECORDED, TIMING, Param,
                                   ParameterError, declare_parameters, load_file)
@@ -204,6 +204,16 @@ class WfsNode(LoopNode):
             "true_disturbance_m": truths[0], "true_residual_m": truths[1]}, also=record)
         self.times.mark("published", k, self.image_pub.sent_at_s)
         self.count_processed(k, started, others_s=self.image_pub.direct_readers_s)
+
+    def rehearse(self) -> None:
+        """A flat frame's exposure and projections, :data:`REHEARSALS` times; the exposure model's
+        output is a fresh array and its noise is seeded by the frame index, so nothing changes."""
+        flat_m = np.zeros(self.dm_shape)
+        for _ in range(REHEARSALS):
+            self.exposure.expose(0, flat_m, 0.0, self.period_s)
+            if self.basis is not None:
+                self.basis.project(flat_m, remove_mean=False)
+                self.dm_truths.mean_opd_m(0.0, self.period_s)
 
     def _disturbance_on_basis(self, frame: dict, opd_m: np.ndarray) -> np.ndarray | None:
         """The frame's OPD on the basis: the telescope's projection when it sent one on this basis, else its own.
