@@ -357,9 +357,9 @@ def format_point(point: dict, title: str) -> str:
                      f"{startup['max_ms']:.2f} ms ({startup['max_ms'] * c['rate_hz'] / 1e3:.2f} frames) after their "
                      f"exposure end")
     gc_stats = stats["gc"]
-    if gc_stats["collections"]:
-        lines.append(f"   garbage collections: {gc_stats['collections']}, longest {gc_stats['longest_ms']:.2f} ms, "
-                     f"{gc_stats['over_1ms']} over 1 ms")
+    lines.append(f"   garbage collections in the loop's processes: {gc_stats['collections']}" + (
+        f", longest {gc_stats['longest_ms']:.2f} ms, {gc_stats['over_1ms']} over 1 ms" if gc_stats["collections"] else
+        " (the start-up objects are frozen, and a frame frees what it allocates)"))
     lines.append("   node counters (processed/late/lost/rejected): " + ", ".join(
         f"{name} {n['processed']}/{n['late']}/{n['lost']}/{n['rejected']}" for name, n in point["nodes"].items()))
     lines.append("   messages that never arrived, per hop (node <- topic): " + (", ".join(

@@ -126,6 +126,27 @@ def test_lost_frames_are_grouped_into_episodes_with_the_telescope_s_worst_latene
     assert loop_stats.loss_episodes(synthetic_logs())["episodes"] == 0
 
 
+def test_a_node_process_marks_its_collections_in_its_time_log_and_the_benchmark_reads_them(tmp_path):
+    import gc
+
+    from eclips_common.node import _gc_marks
+    from eclips_common.timing_log import FrameTimeLog, load_time_log
+    times = FrameTimeLog(str(tmp_path / "dm.npz"))
+    mark = _gc_marks(times)
+    gc.callbacks.append(mark)
+    try:
+        cycle = []
+        cycle.append(cycle)
+        del cycle
+        gc.collect(1)
+        gc.collect(2)
+    finally:
+        gc.callbacks.remove(mark)
+    pauses = loop_stats.gc_pauses({"dm": load_time_log(times.save())})
+    assert pauses["collections"] == 2 and pauses["longest_ms"] >= 0
+    assert list(load_time_log(tmp_path / "dm.npz")["gc_start"][0]) == [1, 2]
+
+
 def test_start_up_ages_at_the_rtc_of_the_first_frames():
     logs = synthetic_logs(lost=[2])
     frames, received_s = logs["rtc"]["received"]
