@@ -136,10 +136,10 @@ class LoopNode(Node):
         """Enter ``state``: log it (``severity`` info, warning or error), publish the status and a
         NODE_STATE event (the bag holds every transition).
 
-        An overloaded loop flaps between states every few frames (safe hold, running,
-        skipping): at 1 kHz the RTC and the DM changed state some 400 times a second, and
-        the log line and the status of each took 8 % of the loop's CPU, which deepened
-        the overload (``benchmarks/profile_frame.py``). So the log of an info or a
+        An overloaded loop flaps between states (safe hold, running, skipping): a 60 s
+        run at 1 kHz recorded 742 transitions of the RTC and 222 of the DM, and in an
+        overloaded profile the log lines and statuses of such flaps held 8 % of the loop
+        thread's samples, which deepened the overload (``benchmarks/profile_frame.py``). So the log of an info or a
         warning goes through the per-second throttle of :meth:`warn` (counted in
         ``warnings_repeated``), and the status goes out at once unless one went out for a
         transition less than ``STATE_STATUS_INTERVAL_S`` ago; the next frame after that
