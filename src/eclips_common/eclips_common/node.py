@@ -139,11 +139,11 @@ class LoopNode(Node):
         An overloaded loop flaps between states (safe hold, running, skipping): a 60 s
         run at 1 kHz recorded 742 transitions of the RTC and 222 of the DM, and in an
         overloaded profile the log lines and statuses of such flaps held 8 % of the loop
-        thread's samples, which deepened the overload (``benchmarks/profile_frame.py``). So the log of an info or a
-        warning goes through the per-second throttle of :meth:`warn` (counted in
-        ``warnings_repeated``), and the status goes out at once unless one went out for a
-        transition less than ``STATE_STATUS_INTERVAL_S`` ago; the next frame after that
-        interval, or the periodic status, then carries the state. Errors are always
+        thread's samples, which deepened the overload (``benchmarks/profile_frame.py``).
+        So the log of an info or a warning goes through the per-second throttle of
+        :meth:`warn` (counted in ``warnings_repeated``), and the status goes out at once
+        unless one went out for a transition less than ``STATE_STATUS_INTERVAL_S`` ago;
+        the next frame after that interval, or the periodic status, then carries the state. Errors are always
         logged, and the event of every transition is always published: the record
         misses none (a DM's trip was lost from it when a start-up flap had logged one).
         """
