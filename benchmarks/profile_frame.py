@@ -75,15 +75,26 @@ def stage_of(frames: list[str]) -> str:
     return "other"
 
 
-def parse_raw(path: Path) -> dict[str, collections.Counter]:
-    """Samples per thread (``thread (tid): name``) and stage of py-spy's ``--format raw`` output."""
+def functions_on(frames: list[str]) -> set[str]:
+    """The functions on a stack, once each, without their line (``LoopNode.set_state (eclips_common/node.py)``)."""
+    return {frame.rsplit(":", 1)[0] + ")" if frame.endswith(")") and ":" in frame else frame
+            for frame in frames if not frame.startswith(("thread (", "process "))}
+
+
+def parse_raw(path: Path, keys=lambda frames: (stage_of(frames),)) -> dict[str, collections.Counter]:
+    """Samples per thread (``thread (tid): name``) and key of py-spy's ``--format raw`` output.
+
+    ``keys(frames)`` gives the keys a stack's samples count for: its stage (the
+    default), or every function on it (:func:`functions_on`, inclusive shares).
+    """
     threads: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
     for line in path.read_text().splitlines():
         stack, _, count = line.rpartition(" ")
         frames = stack.split(";")
         # py-spy names a thread "thread (tid): name" (or "process ..." first with --subprocesses).
         thread = next((f for f in frames if f.startswith("thread (")), "thread (0): ?")
-        threads[thread][stage_of(frames)] += int(count)
+        for key in keys(frames):
+            threads[thread][key] += int(count)
     return threads
 
 
@@ -145,6 +156,8 @@ def main(argv=None) -> int:
     parser.add_argument("--profile-s", type=float, default=12.0)
     parser.add_argument("--sample-rate-hz", type=int, default=250)
     parser.add_argument("--output", type=Path, default=Path("runs/profile_frame.json"))
+    parser.add_argument("--functions", type=int, default=0,
+                        help="also print the N functions with the most samples on their stack, per thread")
     args = parser.parse_args(argv)
     py_spy = shutil.which("py-spy")
     if py_spy is None:
@@ -185,6 +198,7 @@ def main(argv=None) -> int:
             loop.wait(60)
             raise
         threads = parse_raw(raw)
+        functions = parse_raw(raw, keys=functions_on)
         args.output.parent.mkdir(parents=True, exist_ok=True)
         raw_copy = args.output.with_suffix(".raw.txt")  # for flamegraph.pl or a second look
         shutil.copyfile(raw, raw_copy)
@@ -209,6 +223,10 @@ def main(argv=None) -> int:
             print(f"   {stage:52s} {n / samples * cpu_ms:7.3f} ms  ({n / samples:6.1%})")
         result["threads"][name] = {"cpu_ms_per_frame": cpu_ms, "sampled_ms_per_frame": samples * to_ms,
                                    "stage_fraction": {stage: n / samples for stage, n in stages.items()}}
+        if args.functions:
+            print(f"   the {args.functions} functions with the most samples on their stack (inclusive):")
+            for function, n in functions[thread].most_common(args.functions):
+                print(f"      {n / samples:6.1%}  {function}")
     others_ms = sum(cpu_after_s.get(tid, 0.0) - cpu_before_s.get(tid, 0.0) for tid in cpu_after_s
                     if not any(f"({tid})" in thread for thread in threads)) * 1e3 / frames
     print(f"\nthe process's other threads (DDS, not Python): {others_ms:.3f} ms of CPU a frame")

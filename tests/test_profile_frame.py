@@ -48,6 +48,16 @@ def test_raw_samples_are_counted_per_thread_and_stage(tmp_path):
     assert threads["thread (100): MainThread"] == {"other": 3}
 
 
+def test_inclusive_function_counts_take_each_function_once_a_stack_without_its_line(tmp_path):
+    raw = tmp_path / "profile.txt"
+    recursive = ["RtcNode._on_image (eclips_rtc/rtc_node.py:288)", "RtcNode._on_image (eclips_rtc/rtc_node.py:300)"]
+    raw.write_text(";".join(CHAIN + recursive) + " 4\n" + ";".join(CHAIN) + " 1\n")
+    functions = profile_frame.parse_raw(raw, keys=profile_frame.functions_on)[RT]
+    assert functions["RtcNode._on_image (eclips_rtc/rtc_node.py)"] == 4
+    assert functions["TelescopeNode.tick (eclips_disturbance/telescope_node.py)"] == 5
+    assert RT not in functions and len(functions) == len(CHAIN) - 1 + 1
+
+
 def test_the_cpu_of_this_processs_threads_is_read_by_thread_id():
     cpu = profile_frame.thread_cpu_s(os.getpid())
     assert os.getpid() in cpu and all(seconds >= 0 for seconds in cpu.values())

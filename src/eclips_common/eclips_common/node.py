@@ -137,9 +137,9 @@ class LoopNode(Node):
         NODE_STATE event (the bag holds every transition).
 
         An overloaded loop flaps between states (safe hold, running, skipping): a 60 s
-        run at 1 kHz recorded 742 transitions of the RTC and 222 of the DM, and in an
-        overloaded profile the log lines and statuses of such flaps held 8 % of the loop
-        thread's samples, which deepened the overload (``benchmarks/profile_frame.py``).
+        run at 1 kHz recorded 742 transitions of the RTC and 222 of the DM, and the log
+        lines and statuses of such flaps held 1.6-2.3 % of the loop thread's samples
+        (``benchmarks/profile_frame.py --functions``), more the deeper the overload.
         So the log of an info or a warning goes through the per-second throttle of
         :meth:`warn` (counted in ``warnings_repeated``), and the status goes out at once
         unless one went out for a transition less than ``STATE_STATUS_INTERVAL_S`` ago;
