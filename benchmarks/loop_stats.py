@@ -149,6 +149,15 @@ def frame_period_jitter(logs: dict, rate_hz: float, warmup_s: float) -> dict:
     return out
 
 
+def _answerable(logs: dict) -> tuple[tuple, tuple, np.ndarray]:
+    """The telescope's exposure ends and the DM's applications (``(frames, times_s)`` each), and the frames
+    up to the last one the DM applied: those after it were in flight when the run stopped."""
+    published = event(logs, "telescope", "exposure_end")
+    applied = event(logs, "dm", "applied")
+    last_applied = int(applied[0].max()) if applied[0].size else -1
+    return published, applied, published[0][published[0] <= last_applied]
+
+
 def frame_accounting(logs: dict, rate_hz: float, delay_frames: float) -> dict:
     """Lost, late and not-ready-in-time frames over the whole run.
 
@@ -162,10 +171,7 @@ def frame_accounting(logs: dict, rate_hz: float, delay_frames: float) -> dict:
       after the exposure end, i.e. after it was due.
     """
     period_s = 1.0 / rate_hz
-    published = event(logs, "telescope", "exposure_end")
-    applied = event(logs, "dm", "applied")
-    last_applied = int(applied[0].max()) if applied[0].size else -1
-    answerable = published[0][published[0] <= last_applied]
+    published, applied, answerable = _answerable(logs)
     stages = {"wfs": ("wfs", "received"), "rtc": ("rtc", "received"), "dm": ("dm", "received"),
               "applied": ("dm", "applied")}
     missing_at = {stage: int(np.count_nonzero(~np.isin(answerable, event(logs, *ev)[0])))
@@ -175,7 +181,7 @@ def frame_accounting(logs: dict, rate_hz: float, delay_frames: float) -> dict:
     late = int(np.count_nonzero(lateness_s > 0.5 * period_s))
     return {"published": int(published[0].size), "applied": int(applied[0].size),
             "lost": missing_at["applied"],
-            "unanswered_at_stop": int(np.count_nonzero(published[0] > last_applied)),
+            "unanswered_at_stop": int(published[0].size - answerable.size),
             "missing_at": missing_at, "late": late,
             "late_fraction": late / max(int(applied[0].size), 1),
             "not_ready_in_time": int(np.count_nonzero(ready_s >= delay_frames * period_s))}
@@ -191,10 +197,7 @@ def loss_episodes(logs: dict, gap_frames: int = 20, lookback_frames: int = 20) -
     late tick says that thread was held up (busy with earlier frames, waiting
     for a core or the GIL) when the loss began.
     """
-    published = event(logs, "telescope", "exposure_end")
-    applied = event(logs, "dm", "applied")
-    last_applied = int(applied[0].max()) if applied[0].size else -1
-    answerable = published[0][published[0] <= last_applied]
+    published, applied, answerable = _answerable(logs)
     lost = answerable[~np.isin(answerable, applied[0])]
     if not lost.size:
         return {"episodes": 0, "first_frames": [], "lost": [], "publish_lateness_max_ms": []}
