@@ -198,7 +198,7 @@ def main(argv=None) -> int:
             loop.wait(60)
             raise
         threads = parse_raw(raw)
-        functions = parse_raw(raw, keys=functions_on)
+        functions = parse_raw(raw, keys=functions_on) if args.functions else {}
         args.output.parent.mkdir(parents=True, exist_ok=True)
         raw_copy = args.output.with_suffix(".raw.txt")  # for flamegraph.pl or a second look
         shutil.copyfile(raw, raw_copy)

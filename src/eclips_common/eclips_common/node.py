@@ -126,7 +126,7 @@ class LoopNode(Node):
 
         The first frames of a real-time run paid for all that ran for the first time
         (CPython's specialising interpreter, numpy's first calls, lazy caches): at 500 Hz,
-        composed, frames 1-2 and 4-5 reached the RTC 6 ms old, past its controllers' stable
+        composed, frames 1, 2, 4 and 5 reached the RTC 6-7 ms old, past its controllers' stable
         delay, and were skipped (``benchmarks/bench_loop.py``). Nodes with work to do a
         frame override this. It runs once, as the node's outputs are matched and before
         the node reports "running": before the telescope, which waits for that, starts.
@@ -143,9 +143,10 @@ class LoopNode(Node):
         So the log of an info or a warning goes through the per-second throttle of
         :meth:`warn` (counted in ``warnings_repeated``), and the status goes out at once
         unless one went out for a transition less than ``STATE_STATUS_INTERVAL_S`` ago;
-        the next frame after that interval, or the periodic status, then carries the state. Errors are always
-        logged, and the event of every transition is always published: the record
-        misses none (a DM's trip was lost from it when a start-up flap had logged one).
+        the next frame after that interval, or the periodic status, then carries the
+        state. Errors are always logged, and the event of every transition is always
+        published: the record misses none (a DM's trip was lost from it when a start-up
+        flap had logged one).
         """
         self.state = state
         self.last_message = message
@@ -154,12 +155,8 @@ class LoopNode(Node):
             self.get_logger().error(message)
         else:
             self._log_throttled(f"state {state}", message, severity)
-        now_s = time.monotonic()
-        if now_s - self._state_status_s >= STATE_STATUS_INTERVAL_S:
-            self._state_status_s = now_s
-            self.publish_status()
-        else:
-            self._status_behind = True
+        self._status_behind = True
+        self._publish_status_if_due()
         self.publish_event(LoopEvent.NODE_STATE, f"{self.get_name()}: {state}: {message}")
 
     def publish_event(self, kind: int, message: str) -> None:
@@ -245,8 +242,14 @@ class LoopNode(Node):
         self.last_frame_index = frame_index
         self._busy_total_s += busy_s
         self._busy_max_s = max(self._busy_max_s, busy_s)
-        if self._status_behind and time.monotonic() - self._state_status_s >= STATE_STATUS_INTERVAL_S:
-            self._state_status_s = time.monotonic()
+        if self._status_behind:
+            self._publish_status_if_due()
+
+    def _publish_status_if_due(self) -> None:
+        """The status of a state change, unless one went out less than ``STATE_STATUS_INTERVAL_S`` ago."""
+        now_s = time.monotonic()
+        if now_s - self._state_status_s >= STATE_STATUS_INTERVAL_S:
+            self._state_status_s = now_s
             self.publish_status()
 
     def count_rejected(self, reason: str, kind: str = "rejected") -> None:
