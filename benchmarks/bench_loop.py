@@ -117,7 +117,8 @@ def run_loop_once(args, pixels_across: int, rate_hz: float, duration_s: float, r
     shutil.rmtree(run_dir, ignore_errors=True)
     spec = RunSpec(rate_hz=float(rate_hz), pixels_across=pixels_across, grid_size_px=args.grid_size_px,
                    num_modes=args.num_modes, delay_frames=args.delay_frames, duration_s=duration_s,
-                   timing="realtime", record=args.record, time_log_dir=str(log_dir.resolve()),
+                   timing="realtime", record=args.record, record_decimation=args.record_decimation,
+                   time_log_dir=str(log_dir.resolve()),
                    realtime_priority=args.realtime_priority, deployment=args.deployment,
                    hosts=";".join(host_entries(args)), host_backend=args.hosts)
     params_file = prepare_run(spec, run_dir, args.bags_dir, args.cache_dir)
@@ -360,6 +361,19 @@ def format_point(point: dict, title: str) -> str:
     lines.append(f"   garbage collections in the loop's processes: {gc_stats['collections']}" + (
         f", longest {gc_stats['longest_ms']:.2f} ms, {gc_stats['over_1ms']} over 1 ms" if gc_stats["collections"] else
         " (the start-up objects are frozen, and a frame frees what it allocates)"))
+    for name, thread in stats["realtime_threads"].items():
+        off, lock, late = thread["off_cpu"], thread["lock_wait"], thread["late_start"]
+
+        def longest(stretch):
+            return f"longest {stretch['longest_ms']:.2f} ms" if stretch["longest_ms"] is not None else "none"
+
+        lines.append(
+            f"   real-time thread of {name}'s process, steady window: in actions {100 * thread['busy_fraction']:.1f} % "
+            f"of the time, on a CPU {100 * thread['cpu_fraction']:.1f} % ({thread['cpu_per_frame_ms']:.3f} ms a frame; "
+            f"{thread['actions_over_one_period_cpu']} actions used more than a period); off a CPU inside actions "
+            f"{off['total_s']:.3f} s ({off['over_stall']} stretches > {thread['stall_ms']:g} ms, {off['over_stall_s']:.3f} s, "
+            f"{longest(off)}); waiting for the process's lock {lock['total_s']:.3f} s ({longest(lock)}); started after "
+            f"due and free {late['total_s']:.3f} s ({late['over_stall']} times > {thread['stall_ms']:g} ms, {longest(late)})")
     lines.append("   node counters (processed/late/lost/rejected): " + ", ".join(
         f"{name} {n['processed']}/{n['late']}/{n['lost']}/{n['rejected']}" for name, n in point["nodes"].items()))
     lines.append("   messages that never arrived, per hop (node <- topic): " + (", ".join(
@@ -467,6 +481,8 @@ def parse_args(argv=None):
                              "of the deployment on a host of its own, the recorder on this machine)")
     parser.add_argument("--record", action=argparse.BooleanOptionalAction, default=True,
                         help="run the recorder beside the loop, as a recorded run does")
+    parser.add_argument("--record-decimation", type=int, default=10,
+                        help="one frame in N recorded in full (the run's record_decimation)")
     parser.add_argument("--realtime-priority", type=int, default=0,
                         help="SCHED_FIFO base priority of the nodes and of the ping-pong "
                              "(eclips_common.realtime; 0: the normal scheduler)")
@@ -493,6 +509,10 @@ def parse_args(argv=None):
     parser.add_argument("--bags-dir", type=Path, default=Path("bags"))
     parser.add_argument("--cache-dir", type=Path, default=Path("runs/cache"))
     args = parser.parse_args(argv)
+    from eclips_common.params import RECORD_DECIMATION
+    if not 0 <= args.record_decimation <= RECORD_DECIMATION.max_value:
+        parser.error(f"--record-decimation must be in 0..{RECORD_DECIMATION.max_value} (0: no full frame), "
+                     f"got {args.record_decimation}")
     if args.quick:
         args.duration_s = args.baseline_duration_s = 2.0
         args.max_rate_search = "off"

@@ -16,6 +16,7 @@ Counting conventions:
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -243,6 +244,60 @@ def gc_pauses(logs: dict) -> dict:
             "over_1ms": int(np.count_nonzero(durations_s > 1e-3))}
 
 
+#: Events of a traced real-time thread (``eclips_common.scheduler.WallClockScheduler.trace``).
+RT_EVENTS = ("rt_due", "rt_start", "rt_locked", "rt_end", "rt_cpu_start", "rt_cpu_end")
+
+
+def realtime_threads(logs: dict, start_s: float, end_s: float, rate_hz: float, stall_s: float = 1e-3) -> dict:
+    """Where each process's real-time thread spent the wall time of [start_s, end_s], from its action marks.
+
+    Keyed by the node whose log holds the marks (a process's first logged node).
+    Every action that started in the window counts, split into its wait for the
+    process's lock (``rt_locked - rt_start``: an executor callback held it), its
+    CPU (the thread's CPU clock) and the rest of its wall time, off a CPU inside
+    the action (waiting for a core or the GIL, or blocked in a call). A *late
+    start* is how long after it was both due and free (the previous action
+    ended) the thread took an action: its wake-up from the timed wait, or the
+    GIL taken back. Counts are of the stretches over ``stall_s``; an action whose
+    CPU exceeded a frame period is counted apart.
+    """
+    out = {}
+    period_s = 1.0 / rate_hz
+    for node, node_logs in sorted(logs.items()):
+        if not all(name in node_logs for name in RT_EVENTS):
+            continue
+        # Indices count up from 0, each marked once per event; an action cut off by the stop lacks its end.
+        indices = functools.reduce(np.intersect1d, (node_logs[name][0] for name in RT_EVENTS))
+        columns = {}
+        for name in RT_EVENTS:
+            frames, times = node_logs[name]
+            columns[name] = np.asarray(times, dtype=np.float64)[np.searchsorted(frames, indices)]
+        ready_s = np.maximum(columns["rt_due"][1:], columns["rt_end"][:-1])
+        late_start_s = np.r_[0.0, np.maximum(columns["rt_start"][1:] - ready_s, 0.0)]
+        inside = (columns["rt_start"] >= start_s) & (columns["rt_start"] <= end_s)
+        col = {name: values[inside] for name, values in columns.items()}
+        late_start_s = late_start_s[inside]
+        span_s = end_s - start_s
+        lock_s = col["rt_locked"] - col["rt_start"]
+        cpu_s = col["rt_cpu_end"] - col["rt_cpu_start"]
+        off_cpu_s = np.maximum(col["rt_end"] - col["rt_locked"] - cpu_s, 0.0)
+
+        def stretches(values_s):
+            over = values_s[values_s > stall_s]
+            return {"total_s": float(values_s.sum()), "over_stall": int(over.size),
+                    "over_stall_s": float(over.sum()),
+                    "longest_ms": float(values_s.max()) * 1e3 if values_s.size else None}
+
+        out[node] = {"actions": int(inside.sum()), "span_s": span_s, "stall_ms": stall_s * 1e3,
+                     "busy_fraction": float((col["rt_end"] - col["rt_start"]).sum()) / span_s if span_s > 0 else None,
+                     "cpu_fraction": float(cpu_s.sum()) / span_s if span_s > 0 else None,
+                     "cpu_per_frame_ms": float(cpu_s.sum()) / (span_s * rate_hz) * 1e3 if span_s > 0 else None,
+                     "actions_over_one_period_cpu": int(np.count_nonzero(cpu_s > period_s)),
+                     "lock_wait": stretches(lock_s), "off_cpu": stretches(off_cpu_s),
+                     "late_start": stretches(late_start_s)}
+    return out
+
+
 def loop_statistics(logs: dict, rate_hz: float, delay_frames: float, warmup_s: float) -> dict:
     """Every figure of one loop run: hop latencies, frame period, frame accounting.
 
@@ -274,6 +329,8 @@ def loop_statistics(logs: dict, rate_hz: float, delay_frames: float, warmup_s: f
         "loss_episodes": loss_episodes(logs),
         "gc": gc_pauses(logs),
         "startup": startup_ages(logs),
+        "realtime_threads": (realtime_threads(logs, float(steady_end_s.min()), float(steady_end_s.max()), rate_hz)
+                             if steady_end_s.size else {}),
     }
 
 

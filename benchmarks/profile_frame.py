@@ -8,7 +8,7 @@ Run::
     ./eclips exec python benchmarks/profile_frame.py --timing lockstep --grid-size-px 128   # the demo's
 
 The loop runs as ``eclips_loop`` starts it (sample B, integrator on 10 modes,
-M_V = 0, recorder on, ``--deployment composed``), in real time or in lockstep
+M_V = 0, recorder on unless ``--no-record``, ``--deployment composed``), in real time or in lockstep
 (``--timing``; a lockstep run is stopped by SIGINT once profiled); after
 ``--warmup-s`` the process of the loop's nodes is sampled by py-spy for
 ``--profile-s`` (``--nonblocking``: the process is never stopped, so the
@@ -158,7 +158,11 @@ def main(argv=None) -> int:
     parser.add_argument("--output", type=Path, default=Path("runs/profile_frame.json"))
     parser.add_argument("--functions", type=int, default=0,
                         help="also print the N functions with the most samples on their stack, per thread")
+    parser.add_argument("--record", action=argparse.BooleanOptionalAction, default=True,
+                        help="run the recorder beside the loop (what it costs the loop's process: run both)")
     args = parser.parse_args(argv)
+    if args.timing == "lockstep" and not args.record:
+        parser.error("--no-record needs --timing realtime: a lockstep profile counts its frames in the bag")
     py_spy = shutil.which("py-spy")
     if py_spy is None:
         parser.error("py-spy not found: install it with `./eclips exec pip install py-spy`")
@@ -170,7 +174,7 @@ def main(argv=None) -> int:
                    "--deployment", args.deployment, "--rate-hz", str(args.rate_hz),
                    "--grid-size-px", str(args.grid_size_px), "--pixels-across", str(args.pixels_across),
                    "--magnitude-v", str(args.magnitude_v), "--duration-s", str(duration_s),
-                   "--run-dir", str(run_dir)]
+                   "--run-dir", str(run_dir), "--record" if args.record else "--no-record"]
         loop = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         try:
             # The WFS's process: the whole loop when composed.
@@ -208,7 +212,7 @@ def main(argv=None) -> int:
         raise RuntimeError(f"no frame in the profile window: {output[-2000:]}")
     to_ms = 1e3 / args.sample_rate_hz / frames
     print(f"profile_frame: {args.deployment}, {args.timing}, {args.rate_hz:g} Hz, grid {args.grid_size_px} px, WFS "
-          f"{args.pixels_across} px, M_V {args.magnitude_v:g}, recorder on; py-spy {args.sample_rate_hz} Hz "
+          f"{args.pixels_across} px, M_V {args.magnitude_v:g}, recorder {'on' if args.record else 'off'}; py-spy {args.sample_rate_hz} Hz "
           f"for {round(args.profile_s)} s ({frames:.0f} frames) after {args.warmup_s:g} s")
     result = {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
               "frames": frames, "threads": {}, "loop_exit": loop.returncode, "loop_tail": output[-3000:]}

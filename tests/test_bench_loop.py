@@ -292,3 +292,105 @@ def test_sustained_needs_no_lost_frame_and_the_nominal_rate():
     # An opened loop answers every frame with a flat command: nothing is lost, nothing is corrected.
     ok, reason = loop_stats.sustained(stats, 0, True, opened="loop opened at frame 5423: residual 1068.0 pm rms")
     assert not ok and "the RTC opened the loop (loop opened at frame 5423" in reason
+
+
+def _rt_log(rows):
+    """A traced thread's marks from (due, start, locked, end, cpu) rows [s], indexed 0, 1, ..."""
+    columns = np.asarray(rows, dtype=np.float64).T
+    index = np.arange(len(rows))
+    due, start, locked, end, cpu_s = columns
+    cpu_start = np.cumsum(np.r_[0.0, cpu_s[:-1]]) + 10.0
+    return {"rt_due": (index, T0_S + due), "rt_start": (index, T0_S + start), "rt_locked": (index, T0_S + locked),
+            "rt_end": (index, T0_S + end), "rt_cpu_start": (index, cpu_start), "rt_cpu_end": (index, cpu_start + cpu_s)}
+
+
+def test_the_real_time_thread_split_into_cpu_off_cpu_lock_waits_and_late_starts():
+    ms = 1e-3
+    rows = [
+        (0.0, 0.1 * ms, 0.1 * ms, 0.9 * ms, 0.8 * ms),   # on time after a 0.1 ms wake-up, all CPU
+        (1.0 * ms, 3.0 * ms, 5.0 * ms, 6.0 * ms, 0.5 * ms),   # woke 2 ms late, 2 ms for the lock, 0.5 ms off CPU
+        (2.0 * ms, 6.0 * ms, 6.0 * ms, 9.0 * ms, 1.2 * ms),   # due while the previous ran: free at 6 ms, no late start
+        (9.5 * ms, 9.5 * ms, 9.5 * ms, 9.6 * ms, 0.1 * ms),
+        (50 * ms, 50 * ms, 50 * ms, 51 * ms, 1.0 * ms),       # after the window
+    ]
+    logs = {"dm": _rt_log(rows), "wfs": {"received": (np.arange(2), T0_S + np.zeros(2))}}
+    threads = loop_stats.realtime_threads(logs, T0_S, T0_S + 10 * ms, rate_hz=1000.0)
+    assert list(threads) == ["dm"]
+    thread = threads["dm"]
+    assert thread["actions"] == 4
+    # Wall-clock doubles near T0_S resolve 0.24 us: 1e-4 of a 10 ms window.
+    assert thread["busy_fraction"] == pytest.approx((0.8 + 3.0 + 3.0 + 0.1) / 10, abs=1e-4)
+    assert thread["cpu_fraction"] == pytest.approx((0.8 + 0.5 + 1.2 + 0.1) / 10, abs=1e-4)
+    assert thread["cpu_per_frame_ms"] == pytest.approx(0.26, abs=1e-6)
+    assert thread["actions_over_one_period_cpu"] == 1
+    assert thread["lock_wait"]["total_s"] == pytest.approx(2 * ms, abs=1e-6)
+    assert thread["lock_wait"]["over_stall"] == 1
+    assert thread["off_cpu"]["total_s"] == pytest.approx((0.5 + 1.8) * ms, abs=1e-6)
+    assert thread["off_cpu"]["longest_ms"] == pytest.approx(1.8, abs=1e-3)
+    assert thread["late_start"]["total_s"] == pytest.approx(2 * ms, abs=1e-6)
+    assert thread["late_start"]["over_stall"] == 1
+    assert thread["late_start"]["longest_ms"] == pytest.approx(2.0, abs=1e-3)
+
+
+def test_an_action_cut_off_by_the_stop_is_left_out_and_a_log_without_marks_gives_nothing():
+    ms = 1e-3
+    log = _rt_log([(0.0, 0.0, 0.0, 1 * ms, 1 * ms), (1 * ms, 1 * ms, 1 * ms, 2 * ms, 1 * ms)])
+    log["rt_end"] = (log["rt_end"][0][:1], log["rt_end"][1][:1])
+    log["rt_cpu_end"] = (log["rt_cpu_end"][0][:1], log["rt_cpu_end"][1][:1])
+    thread = loop_stats.realtime_threads({"dm": log}, T0_S, T0_S + 2 * ms, rate_hz=1000.0)["dm"]
+    assert thread["actions"] == 1
+    assert loop_stats.realtime_threads(synthetic_logs(), T0_S, T0_S + 1.0, rate_hz=1000.0) == {}
+
+
+def test_a_traced_scheduler_marks_each_action_and_the_benchmark_tells_cpu_from_waiting(tmp_path):
+    import threading
+    import time
+
+    from eclips_common.scheduler import WallClockScheduler
+    from eclips_common.timing_log import FrameTimeLog, load_time_log
+    times = FrameTimeLog(str(tmp_path / "dm.npz"))
+    lock = threading.Lock()
+    scheduler = WallClockScheduler(lock=lock)
+    scheduler.trace(times)
+    done = threading.Event()
+
+    def spin():
+        end = time.thread_time() + 0.03
+        while time.thread_time() < end:
+            pass
+
+    start_s = time.time() + 0.05
+    scheduler.call_at(start_s, spin)
+    scheduler.call_at(start_s + 0.001, lambda: time.sleep(0.03))
+    scheduler.call_at(start_s + 0.002, done.set)
+    with lock:   # the second action waits for the lock the executor would hold
+        time.sleep(0.11)
+    assert done.wait(2.0)
+    scheduler.stop()
+    logs = {"dm": load_time_log(times.save())}
+    assert list(logs["dm"]["rt_start"][0]) == [0, 1, 2]
+    thread = loop_stats.realtime_threads(logs, start_s - 1.0, start_s + 1.0, rate_hz=1000.0)["dm"]
+    assert thread["actions"] == 3
+    assert thread["lock_wait"]["longest_ms"] >= 40   # the lock was held until 0.11 s, the first action began at 0.05 s
+    assert 25 <= thread["off_cpu"]["longest_ms"] < 200   # the sleeping action
+    assert thread["cpu_fraction"] * 2.0 >= 0.025   # the spinning one
+    assert thread["actions_over_one_period_cpu"] >= 1
+    untraced = FrameTimeLog("")
+    scheduler = WallClockScheduler()
+    scheduler.trace(untraced)
+    scheduler.call_at(time.time(), done.clear)
+    scheduler.stop()
+    assert untraced.arrays() == {}
+
+
+def test_the_benchmark_refuses_a_record_decimation_the_nodes_would_refuse(capsys, monkeypatch):
+    monkeypatch.syspath_prepend(str(_PATH.parent))
+    spec = importlib.util.spec_from_file_location("bench_loop", _PATH.parent / "bench_loop.py")
+    bench_loop = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench_loop)
+    assert bench_loop.parse_args(["--record-decimation", "1000"]).record_decimation == 1000
+    for bad in ("-1", "1000001"):
+        with pytest.raises(SystemExit) as exit_info:
+            bench_loop.parse_args(["--record-decimation", bad])
+        assert exit_info.value.code == 2
+        assert f"--record-decimation must be in 0..1000000 (0: no full frame), got {bad}" in capsys.readouterr().err

@@ -79,3 +79,10 @@ def test_lockstep_frames_are_the_commands_the_recorder_received_in_the_window(tm
     assert profile_frame.commands_received(tmp_path / "bag", 1200, 1490) == 30
     assert profile_frame.commands_received(tmp_path / "bag", 0, 10**9) == 100
     assert profile_frame.commands_received(tmp_path / "bag", 3000, 4000) == 0
+
+
+def test_a_lockstep_profile_without_the_recorder_is_refused_before_anything_runs(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        profile_frame.main(["--timing", "lockstep", "--no-record"])
+    assert exit_info.value.code == 2
+    assert "--no-record needs --timing realtime" in capsys.readouterr().err

@@ -30,8 +30,9 @@ REHEARSALS = 10
 #: Shortest time [s] between two statuses published for state changes (see LoopNode.set_state).
 STATE_STATUS_INTERVAL_S = 0.1
 
-TIME_LOG_DIR = Param("time_log_dir", "", "write per-frame event times to <dir>/<node>.npz when the node "
-                     "stops ('' = off; for the latency benchmark)")
+TIME_LOG_DIR = Param("time_log_dir", "", "write per-frame event times (and, in a process's first node, its "
+                     "collections and real-time thread's actions) to <dir>/<node>.npz when the node stops "
+                     "('' = off; for the latency benchmark)")
 
 
 class LoopNode(Node):
@@ -328,6 +329,7 @@ class LoopNode(Node):
 
 
 _PROCESS_SCHEDULER: WallClockScheduler | None = None
+_PROCESS_SCHEDULER_TIMES: FrameTimeLog | None = None
 
 
 def process_scheduler(bus: intra.IntraProcessBus) -> WallClockScheduler:
@@ -335,7 +337,17 @@ def process_scheduler(bus: intra.IntraProcessBus) -> WallClockScheduler:
     global _PROCESS_SCHEDULER
     if _PROCESS_SCHEDULER is None:
         _PROCESS_SCHEDULER = WallClockScheduler(name="loop-rt", lock=bus.lock)
+        if _PROCESS_SCHEDULER_TIMES is not None:
+            _PROCESS_SCHEDULER.trace(_PROCESS_SCHEDULER_TIMES)
     return _PROCESS_SCHEDULER
+
+
+def _trace_process_scheduler(times: FrameTimeLog) -> None:
+    """Mark the real-time thread's actions in ``times`` (``WallClockScheduler.trace``), from now or its start."""
+    global _PROCESS_SCHEDULER_TIMES
+    _PROCESS_SCHEDULER_TIMES = times
+    if _PROCESS_SCHEDULER is not None:
+        _PROCESS_SCHEDULER.trace(times)
 
 
 def _gc_marks(times: FrameTimeLog):
@@ -433,6 +445,7 @@ def run_nodes(node_classes, args=None) -> int:
     logged = next((node for node in nodes if node.times.enabled), None)
     if logged is not None:
         gc.callbacks.append(_gc_marks(logged.times))
+        _trace_process_scheduler(logged.times)
     try:
         while not stop.done() and rclpy.ok():
             executor.spin_until_future_complete(stop, timeout_sec=0.1)

@@ -33,6 +33,12 @@ class WallClockScheduler:
         Thread name (shows in profilers).
     lock : context manager, optional
         Held while each action runs (the process's lock of :mod:`.intra`).
+
+    Notes
+    -----
+    :meth:`trace` marks each action's times in a time log: what the latency
+    benchmark splits the thread's time with (busy on a CPU, off it inside an
+    action, waiting for the lock, or woken late).
     """
 
     def __init__(self, on_error: Callable[[Exception], None] | None = None, name: str = "wall-clock",
@@ -43,6 +49,7 @@ class WallClockScheduler:
         self._order = itertools.count()
         self._wake = threading.Condition()
         self._stopped = False
+        self._times = None
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
@@ -51,6 +58,15 @@ class WallClockScheduler:
         with self._wake:
             heapq.heappush(self._heap, (time_s, next(self._order), action))
             self._wake.notify()
+
+    def trace(self, times) -> None:
+        """Mark every later action in ``times`` (an ``eclips_common.timing_log.FrameTimeLog``), indexed by action count.
+
+        Wall clock: ``rt_due`` (when it was asked for), ``rt_start`` (when the
+        thread took it), ``rt_locked`` (lock held), ``rt_end``; the thread's CPU
+        clock (``time.thread_time``): ``rt_cpu_start``, ``rt_cpu_end``.
+        """
+        self._times = times if times.enabled else None
 
     def pending(self) -> int:
         with self._wake:
@@ -65,6 +81,7 @@ class WallClockScheduler:
             self._thread.join(timeout_s)
 
     def _run(self) -> None:
+        count = itertools.count()
         while True:
             with self._wake:
                 while not self._stopped:
@@ -77,11 +94,23 @@ class WallClockScheduler:
                     self._wake.wait(wait_s)
                 if self._stopped:
                     return
-                _, _, action = heapq.heappop(self._heap)
+                due_s, _, action = heapq.heappop(self._heap)
+            times = self._times
+            if times is not None:
+                index = next(count)
+                times.mark("rt_due", index, due_s)
+                times.mark("rt_start", index, time.time())
+                times.mark("rt_cpu_start", index, time.thread_time())
             try:
                 with self._lock:
+                    if times is not None:
+                        times.mark("rt_locked", index, time.time())
                     action()
             except Exception as error:  # reported, and the loop goes on with the next action
                 if self._on_error is None:
                     raise
                 self._on_error(error)
+            finally:
+                if times is not None:
+                    times.mark("rt_end", index, time.time())
+                    times.mark("rt_cpu_end", index, time.thread_time())
