@@ -361,12 +361,11 @@ def format_point(point: dict, title: str) -> str:
     lines.append(f"   garbage collections in the loop's processes: {gc_stats['collections']}" + (
         f", longest {gc_stats['longest_ms']:.2f} ms, {gc_stats['over_1ms']} over 1 ms" if gc_stats["collections"] else
         " (the start-up objects are frozen, and a frame frees what it allocates)"))
+    def longest(stretch):
+        return f"longest {stretch['longest_ms']:.2f} ms" if stretch["longest_ms"] is not None else "none"
+
     for name, thread in stats["realtime_threads"].items():
         off, lock, late = thread["off_cpu"], thread["lock_wait"], thread["late_start"]
-
-        def longest(stretch):
-            return f"longest {stretch['longest_ms']:.2f} ms" if stretch["longest_ms"] is not None else "none"
-
         lines.append(
             f"   real-time thread of {name}'s process, steady window: in actions {100 * thread['busy_fraction']:.1f} % "
             f"of the time, on a CPU {100 * thread['cpu_fraction']:.1f} % ({thread['cpu_per_frame_ms']:.3f} ms a frame; "

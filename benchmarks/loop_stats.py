@@ -259,9 +259,11 @@ def realtime_threads(logs: dict, start_s: float, end_s: float, rate_hz: float, s
     start* is how long after it was both due and free (the previous action
     ended) the thread took an action: its wake-up from the timed wait, or the
     GIL taken back. Counts are of the stretches over ``stall_s``; an action whose
-    CPU exceeded a frame period is counted apart.
+    CPU exceeded a frame period is counted apart. An empty window gives nothing.
     """
     out = {}
+    if not end_s > start_s:
+        return out
     period_s = 1.0 / rate_hz
     for node, node_logs in sorted(logs.items()):
         if not all(name in node_logs for name in RT_EVENTS):
@@ -289,9 +291,9 @@ def realtime_threads(logs: dict, start_s: float, end_s: float, rate_hz: float, s
                     "longest_ms": float(values_s.max()) * 1e3 if values_s.size else None}
 
         out[node] = {"actions": int(inside.sum()), "span_s": span_s, "stall_ms": stall_s * 1e3,
-                     "busy_fraction": float((col["rt_end"] - col["rt_start"]).sum()) / span_s if span_s > 0 else None,
-                     "cpu_fraction": float(cpu_s.sum()) / span_s if span_s > 0 else None,
-                     "cpu_per_frame_ms": float(cpu_s.sum()) / (span_s * rate_hz) * 1e3 if span_s > 0 else None,
+                     "busy_fraction": float((col["rt_end"] - col["rt_start"]).sum()) / span_s,
+                     "cpu_fraction": float(cpu_s.sum()) / span_s,
+                     "cpu_per_frame_ms": float(cpu_s.sum()) / (span_s * rate_hz) * 1e3,
                      "actions_over_one_period_cpu": int(np.count_nonzero(cpu_s > period_s)),
                      "lock_wait": stretches(lock_s), "off_cpu": stretches(off_cpu_s),
                      "late_start": stretches(late_start_s)}

@@ -340,6 +340,7 @@ def test_an_action_cut_off_by_the_stop_is_left_out_and_a_log_without_marks_gives
     thread = loop_stats.realtime_threads({"dm": log}, T0_S, T0_S + 2 * ms, rate_hz=1000.0)["dm"]
     assert thread["actions"] == 1
     assert loop_stats.realtime_threads(synthetic_logs(), T0_S, T0_S + 1.0, rate_hz=1000.0) == {}
+    assert loop_stats.realtime_threads({"dm": log}, T0_S, T0_S, rate_hz=1000.0) == {}   # a one-frame window
 
 
 def test_a_traced_scheduler_marks_each_action_and_the_benchmark_tells_cpu_from_waiting(tmp_path):
