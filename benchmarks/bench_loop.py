@@ -361,6 +361,7 @@ def format_point(point: dict, title: str) -> str:
     lines.append(f"   garbage collections in the loop's processes: {gc_stats['collections']}" + (
         f", longest {gc_stats['longest_ms']:.2f} ms, {gc_stats['over_1ms']} over 1 ms" if gc_stats["collections"] else
         " (the start-up objects are frozen, and a frame frees what it allocates)"))
+
     def longest(stretch):
         return f"longest {stretch['longest_ms']:.2f} ms" if stretch["longest_ms"] is not None else "none"
 
