@@ -244,6 +244,13 @@ def gc_pauses(logs: dict) -> dict:
             "over_1ms": int(np.count_nonzero(durations_s > 1e-3))}
 
 
+def _stretches(values_s: np.ndarray, stall_s: float) -> dict:
+    """Total, stretches over ``stall_s`` (count and sum) and longest [ms] of some durations [s]."""
+    over = values_s[values_s > stall_s]
+    return {"total_s": float(values_s.sum()), "over_stall": int(over.size), "over_stall_s": float(over.sum()),
+            "longest_ms": float(values_s.max()) * 1e3 if values_s.size else None}
+
+
 #: Events of a traced real-time thread (``eclips_common.scheduler.WallClockScheduler.trace``).
 RT_EVENTS = ("rt_due", "rt_start", "rt_locked", "rt_end", "rt_cpu_start", "rt_cpu_end")
 
@@ -264,7 +271,7 @@ def realtime_threads(logs: dict, start_s: float, end_s: float, rate_hz: float, s
     out = {}
     if not end_s > start_s:
         return out
-    period_s = 1.0 / rate_hz
+    period_s, span_s = 1.0 / rate_hz, end_s - start_s
     for node, node_logs in sorted(logs.items()):
         if not all(name in node_logs for name in RT_EVENTS):
             continue
@@ -279,24 +286,17 @@ def realtime_threads(logs: dict, start_s: float, end_s: float, rate_hz: float, s
         inside = (columns["rt_start"] >= start_s) & (columns["rt_start"] <= end_s)
         col = {name: values[inside] for name, values in columns.items()}
         late_start_s = late_start_s[inside]
-        span_s = end_s - start_s
         lock_s = col["rt_locked"] - col["rt_start"]
         cpu_s = col["rt_cpu_end"] - col["rt_cpu_start"]
         off_cpu_s = np.maximum(col["rt_end"] - col["rt_locked"] - cpu_s, 0.0)
-
-        def stretches(values_s):
-            over = values_s[values_s > stall_s]
-            return {"total_s": float(values_s.sum()), "over_stall": int(over.size),
-                    "over_stall_s": float(over.sum()),
-                    "longest_ms": float(values_s.max()) * 1e3 if values_s.size else None}
 
         out[node] = {"actions": int(inside.sum()), "span_s": span_s, "stall_ms": stall_s * 1e3,
                      "busy_fraction": float((col["rt_end"] - col["rt_start"]).sum()) / span_s,
                      "cpu_fraction": float(cpu_s.sum()) / span_s,
                      "cpu_per_frame_ms": float(cpu_s.sum()) / (span_s * rate_hz) * 1e3,
                      "actions_over_one_period_cpu": int(np.count_nonzero(cpu_s > period_s)),
-                     "lock_wait": stretches(lock_s), "off_cpu": stretches(off_cpu_s),
-                     "late_start": stretches(late_start_s)}
+                     "lock_wait": _stretches(lock_s, stall_s), "off_cpu": _stretches(off_cpu_s, stall_s),
+                     "late_start": _stretches(late_start_s, stall_s)}
     return out
 
 
